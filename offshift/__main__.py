@@ -1,0 +1,5 @@
+import sys
+
+from offshift.cli import main
+
+sys.exit(main())

@@ -1,0 +1,189 @@
+"""Replay buffer: tensors held once on one device, indices drawn from its own generator.
+
+The same class serves offline training (filled once from :class:`Transitions`) and online
+training (appended to by a collector). Rewards are stored as ``M`` columns, one per member
+of a vectorized model (a shift sweep, or RRS's K shifted critics): the relabel is applied
+once when a row enters the buffer, never per minibatch.
+
+Only ``terminations`` stop bootstrapping. A time-limit truncation is stored as a normal
+transition whose ``next_observation`` is the true final observation, so the TD target
+bootstraps through it (gymnasium's terminated/truncated split).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from offshift.data.transitions import Transitions
+from offshift.relabel import shifted_rewards
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A minibatch; every member of a vectorized model sees the same rows."""
+
+    observations: torch.Tensor  # [B, *obs]
+    actions: torch.Tensor  # [B, *act] (float for continuous, int64 for discrete)
+    rewards: torch.Tensor  # [B, M] one column per member
+    next_observations: torch.Tensor  # [B, *obs]
+    terminations: torch.Tensor  # [B] float32, 1.0 where the episode terminated
+    masks: torch.Tensor | None = None  # [B, M] bootstrap masks (Bootstrapped TD3), else None
+
+
+def reward_columns(
+    data: Transitions,
+    shifts: Sequence[float],
+    *,
+    scale: float = 1.0,
+    terminal_mode: str = "plain",
+    gamma: float | None = None,
+) -> np.ndarray:
+    """``[N, M]`` float32 rewards, column m relabeled with ``shifts[m]`` (see :mod:`offshift.relabel`)."""
+    cols = [
+        shifted_rewards(data.rewards, data.terminations, shift=b, scale=scale, terminal_mode=terminal_mode, gamma=gamma)
+        for b in shifts
+    ]
+    return np.stack(cols, axis=1).astype(np.float32)
+
+
+class Buffer:
+    """Fixed-capacity ring buffer of transitions with ``M`` reward columns."""
+
+    def __init__(
+        self,
+        capacity: int,
+        obs_shape: tuple[int, ...],
+        act_shape: tuple[int, ...],
+        *,
+        num_rewards: int = 1,
+        discrete_actions: bool = False,
+        num_masks: int = 0,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+    ) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self.device = torch.device(device)
+        f32 = dict(dtype=torch.float32, device=self.device)
+        self.observations = torch.zeros((capacity, *obs_shape), **f32)
+        self.next_observations = torch.zeros((capacity, *obs_shape), **f32)
+        if discrete_actions:
+            self.actions = torch.zeros((capacity, *act_shape), dtype=torch.int64, device=self.device)
+        else:
+            self.actions = torch.zeros((capacity, *act_shape), **f32)
+        self.rewards = torch.zeros((capacity, num_rewards), **f32)
+        self.terminations = torch.zeros((capacity,), **f32)
+        self.masks = torch.zeros((capacity, num_masks), **f32) if num_masks else None
+        self.size = 0
+        self.pos = 0
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed))
+
+    # -- filling ------------------------------------------------------------------------
+    @classmethod
+    def from_transitions(
+        cls,
+        data: Transitions,
+        rewards: np.ndarray | None = None,
+        *,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+        discrete_actions: bool = False,
+    ) -> "Buffer":
+        """An offline buffer holding all of ``data``; ``rewards`` is ``[N, M]`` (default: raw, M=1)."""
+        if rewards is None:
+            rewards = data.rewards.astype(np.float32)[:, None]
+        assert rewards.shape[0] == len(data), (rewards.shape, len(data))
+        buf = cls(
+            max(len(data), 1),
+            tuple(data.observations.shape[1:]),
+            tuple(data.actions.shape[1:]),
+            num_rewards=rewards.shape[1],
+            discrete_actions=discrete_actions,
+            device=device,
+            seed=seed,
+        )
+        n = len(data)
+        buf.observations[:n] = torch.as_tensor(np.asarray(data.observations, dtype=np.float32))
+        buf.next_observations[:n] = torch.as_tensor(np.asarray(data.next_observations, dtype=np.float32))
+        act_dtype = np.int64 if discrete_actions else np.float32
+        buf.actions[:n] = torch.as_tensor(np.asarray(data.actions, dtype=act_dtype))
+        buf.rewards[:n] = torch.as_tensor(rewards)
+        buf.terminations[:n] = torch.as_tensor(data.terminations.astype(np.float32))
+        buf.size = n
+        buf.pos = n % buf.capacity
+        return buf
+
+    def add(
+        self,
+        observation: np.ndarray,
+        action: np.ndarray,
+        rewards: np.ndarray,
+        next_observation: np.ndarray,
+        terminated: bool,
+        mask: np.ndarray | None = None,
+    ) -> None:
+        """Append one transition; ``rewards`` is ``[M]`` (already relabeled per column)."""
+        i = self.pos
+        self.observations[i] = torch.as_tensor(observation, dtype=torch.float32)
+        self.actions[i] = torch.as_tensor(action, dtype=self.actions.dtype)
+        self.rewards[i] = torch.as_tensor(rewards, dtype=torch.float32)
+        self.next_observations[i] = torch.as_tensor(next_observation, dtype=torch.float32)
+        self.terminations[i] = float(terminated)
+        if self.masks is not None:
+            assert mask is not None, "this buffer stores bootstrap masks: pass mask"
+            self.masks[i] = torch.as_tensor(mask, dtype=torch.float32)
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def __len__(self) -> int:
+        return self.size
+
+    # -- sampling -----------------------------------------------------------------------
+    def sample_indices(self, batch_size: int) -> torch.Tensor:
+        """Uniform indices with replacement from this buffer's own generator."""
+        if self.size == 0:
+            raise RuntimeError("cannot sample from an empty buffer")
+        return torch.randint(0, self.size, (batch_size,), generator=self.generator, device=self.device)
+
+    def sample(self, batch_size: int) -> Batch:
+        return self.gather(self.sample_indices(batch_size))
+
+    def gather(self, idx: torch.Tensor) -> Batch:
+        return Batch(
+            observations=self.observations[idx],
+            actions=self.actions[idx],
+            rewards=self.rewards[idx],
+            next_observations=self.next_observations[idx],
+            terminations=self.terminations[idx],
+            masks=None if self.masks is None else self.masks[idx],
+        )
+
+    # -- checkpointing ------------------------------------------------------------------
+    def state_dict(self, include_data: bool = True) -> dict[str, object]:
+        """Generator state and position; the contents too unless the buffer is rebuilt from data."""
+        state: dict[str, object] = {"generator": self.generator.get_state(), "size": self.size, "pos": self.pos}
+        if include_data:
+            state["data"] = {
+                "observations": self.observations[: self.size].cpu(),
+                "actions": self.actions[: self.size].cpu(),
+                "rewards": self.rewards[: self.size].cpu(),
+                "next_observations": self.next_observations[: self.size].cpu(),
+                "terminations": self.terminations[: self.size].cpu(),
+                **({"masks": self.masks[: self.size].cpu()} if self.masks is not None else {}),
+            }
+        return state
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        self.generator.set_state(state["generator"])  # type: ignore[arg-type]
+        self.size = int(state["size"])  # type: ignore[arg-type]
+        self.pos = int(state["pos"])  # type: ignore[arg-type]
+        data = state.get("data")
+        if data is not None:
+            for name, value in data.items():  # type: ignore[union-attr]
+                getattr(self, name)[: self.size] = value.to(self.device)

@@ -1,0 +1,57 @@
+"""The ``offshift`` command line: a thin shell over the library.
+
+Each subcommand lives in ``offshift/commands/<name>.py`` with ``register(subparsers)``
+that adds its parser and sets ``func``. Expected errors (:class:`OffshiftError`) become
+one line on stderr and exit status 2; usage errors are argparse's (also status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from offshift import __version__
+from offshift.errors import OffshiftError
+
+# Order is the order shown in --help.
+COMMANDS = ("relabel", "datasets", "train", "online", "sweep", "leaderboard", "check", "quickstart")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="offshift",
+        description="What a reward shift r' = k*r + b does to value-based agents: "
+        "relabel datasets, train offline/online agents, sweep shifts, build leaderboards.",
+    )
+    parser.add_argument("--version", action="version", version=f"offshift {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"offshift.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"offshift.commands.{name}":
+                continue  # not built yet
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except OffshiftError as exc:
+        print(f"offshift {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"offshift {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""Vectorized networks: the leading dimension of every parameter is a member axis.
+
+``VectorizedLinear`` holds weights ``[M, in, out]`` and computes all members with one
+batched matmul (``baddbmm``), so an ensemble of K critics or a sweep of M shifted agents
+costs one kernel per layer instead of a Python loop over modules.
+
+Initialisation is per member from an explicit ``torch.Generator`` each, drawn exactly as
+``torch.nn.Linear`` draws (Kaiming-uniform weights, fan-in uniform bias). Passing M
+generators seeded alike gives M identical members -- what a paired shift sweep wants, so
+that the shift is the only difference; seeding them differently gives an ensemble.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import nn
+
+
+def member_generators(seed: int, members: int, *, shared: bool, stream: int = 0) -> list[torch.Generator]:
+    """One CPU generator per member. ``shared``: all seeded alike (identical members).
+
+    ``stream`` separates independent uses of one run seed (actor vs critic, ...).
+    """
+    gens = []
+    for m in range(members):
+        g = torch.Generator()
+        member_key = 0 if shared else m
+        g.manual_seed(int(seed) * 1_000_003 + stream * 7_919 + member_key)
+        gens.append(g)
+    return gens
+
+
+class VectorizedLinear(nn.Module):
+    """``y[m] = x[m] @ W[m] + b[m]`` for every member m; x is ``[M, B, in]``."""
+
+    def __init__(self, in_features: int, out_features: int, members: int) -> None:
+        super().__init__()
+        self.in_features, self.out_features, self.members = in_features, out_features, members
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features))  # [M, in, out]
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features))  # [M, 1, out]
+
+    @torch.no_grad()
+    def reset_parameters(self, generators: Sequence[torch.Generator]) -> None:
+        """Per-member init identical in distribution and draw order to ``nn.Linear``."""
+        assert len(generators) == self.members
+        bound_w = 1.0 / math.sqrt(self.in_features)  # kaiming_uniform_(a=sqrt(5)) on fan_in
+        bound_b = 1.0 / math.sqrt(self.in_features)
+        for m, g in enumerate(generators):
+            # nn.Linear stores [out, in]; draw in that layout so the values match it.
+            w = torch.empty(self.out_features, self.in_features).uniform_(-bound_w, bound_w, generator=g)
+            b = torch.empty(self.out_features).uniform_(-bound_b, bound_b, generator=g)
+            self.weight[m].copy_(w.T)
+            self.bias[m, 0].copy_(b)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        assert x.dim() == 3 and x.shape[0] == self.members, (x.shape, self.members)
+        return torch.baddbmm(self.bias, x, self.weight)  # [M, B, out]
+
+
+class VectorizedMLP(nn.Module):
+    """An MLP per member: ``[M, B, in] -> [M, B, out]``, ReLU between layers."""
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden: Sequence[int],
+        out_features: int,
+        members: int,
+        generators: Sequence[torch.Generator],
+        *,
+        activation: type[nn.Module] = nn.ReLU,
+    ) -> None:
+        super().__init__()
+        sizes = [in_features, *hidden, out_features]
+        self.layers = nn.ModuleList(VectorizedLinear(a, b, members) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.activation = activation()
+        self.members = members
+        for layer in self.layers:
+            layer.reset_parameters(generators)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers[:-1]:
+            x = self.activation(layer(x))
+        return self.layers[-1](x)
+
+    @torch.no_grad()
+    def add_output_bias(self, offset: torch.Tensor | float) -> None:
+        """Shift every member's output by ``offset`` (scalar or ``[M]``): an initialisation offset."""
+        last = self.layers[-1]
+        off = torch.as_tensor(offset, dtype=last.bias.dtype, device=last.bias.device).reshape(-1, 1, 1)
+        last.bias.add_(off)
+
+
+def expand_members(x: torch.Tensor, members: int) -> torch.Tensor:
+    """``[B, ...] -> [M, B, ...]`` as a broadcast view (no copy)."""
+    return x.unsqueeze(0).expand(members, *x.shape)
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak averaging ``target <- tau*source + (1-tau)*target`` with fused foreach ops."""
+    t_params = list(target.parameters())
+    s_params = list(source.parameters())
+    torch._foreach_lerp_(t_params, s_params, tau)

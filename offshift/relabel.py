@@ -1,0 +1,104 @@
+"""Reward relabeling ``r' = k*r + b``: a pure function ``Transitions -> Transitions``.
+
+Two terminal modes:
+
+* ``plain`` -- the paper's shift: every reward becomes ``k*r + b``. In a task that
+  terminates (Hopper, Walker2d) this is not policy-invariant: a terminal transition stops
+  the stream of ``+b``, so a positive shift also pays the agent for staying alive (a
+  survival bonus) and a negative shift pays it to end the episode early.
+* ``absorbing`` -- a termination enters an absorbing state that keeps paying ``b`` forever,
+  worth ``b/(1-gamma)`` from then on. Terminal transitions get ``k*r + b/(1-gamma)`` and
+  every other one ``k*r + b``. Then ``Q'* = k*Q* + b/(1-gamma)`` exactly, everywhere, so
+  the optimal policy is unchanged and training on ``r'`` from an output bias ``beta`` is
+  the same computation as training on ``k*r`` from ``beta - b/(1-gamma)``: the shift is
+  purely an initialisation offset, which isolates the paper's mechanism from the
+  survival-bonus effect.
+
+Truncations (time limits) are not terminations: they bootstrap, so they get ``k*r + b``
+in both modes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from offshift import __version__
+from offshift.data.transitions import Transitions
+from offshift.errors import ConfigError
+
+TerminalMode = Literal["plain", "absorbing"]
+TERMINAL_MODES: tuple[str, ...] = ("plain", "absorbing")
+
+
+def check_shift_args(shift: float, scale: float, terminal_mode: str, gamma: float | None) -> None:
+    """Validate relabel arguments; raise :class:`ConfigError` naming the field."""
+    if not math.isfinite(shift):
+        raise ConfigError(f"shift must be a finite number, got {shift}")
+    if not math.isfinite(scale) or scale <= 0:
+        raise ConfigError(f"scale must be a finite number > 0 (k > 0 keeps the optimal policy), got {scale}")
+    if terminal_mode not in TERMINAL_MODES:
+        raise ConfigError(f"terminal_mode must be one of {', '.join(TERMINAL_MODES)}, got '{terminal_mode}'")
+    if terminal_mode == "absorbing" and (gamma is None or not 0.0 < gamma < 1.0):
+        raise ConfigError(f"terminal_mode 'absorbing' needs gamma in (0, 1), got {gamma}")
+
+
+def shifted_rewards(
+    rewards: np.ndarray,
+    terminations: np.ndarray,
+    *,
+    shift: float,
+    scale: float = 1.0,
+    terminal_mode: str = "plain",
+    gamma: float | None = None,
+) -> np.ndarray:
+    """``k*r + b`` (multiply first), with ``b/(1-gamma)`` on terminal steps in absorbing mode.
+
+    Computed in float64 and cast back to the input dtype, so the result does not depend
+    on where it is applied (file, buffer, or online collector).
+    """
+    check_shift_args(shift, scale, terminal_mode, gamma)
+    r = scale * rewards.astype(np.float64) + shift
+    if terminal_mode == "absorbing":
+        assert gamma is not None
+        r = np.where(terminations, scale * rewards.astype(np.float64) + shift / (1.0 - gamma), r)
+    out_dtype = rewards.dtype if np.issubdtype(rewards.dtype, np.floating) else np.float32
+    return r.astype(out_dtype)
+
+
+def relabel(
+    data: Transitions,
+    *,
+    shift: float,
+    scale: float = 1.0,
+    terminal_mode: str = "plain",
+    gamma: float | None = None,
+) -> Transitions:
+    """Return a copy of ``data`` with rewards ``k*r + b``; every other array is shared, untouched.
+
+    The provenance gains one entry naming the source (id or path and checksum), k, b, the
+    terminal mode, gamma and the offshift version.
+    """
+    new_rewards = shifted_rewards(
+        data.rewards, data.terminations, shift=shift, scale=scale, terminal_mode=terminal_mode, gamma=gamma
+    )
+    step = {
+        "op": "relabel",
+        "source": data.meta.dataset_id or data.meta.source,
+        "source_checksum": data.checksum(),
+        "scale": float(scale),
+        "shift": float(shift),
+        "terminal_mode": terminal_mode,
+        "gamma": None if gamma is None else float(gamma),
+        "offshift_version": __version__,
+    }
+    meta = data.meta.replace(provenance=tuple(data.meta.provenance) + (step,))
+    return data.replace(rewards=new_rewards, meta=meta)
+
+
+def format_shift(shift: float, scale: float = 1.0) -> str:
+    """Short tag for names: ``k2_b+8`` or ``b-0.5``."""
+    b = f"b{shift:+g}"
+    return b if scale == 1.0 else f"k{scale:g}_{b}"
