@@ -1,0 +1,42 @@
+"""``offshift leaderboard RESULTS... --out DIR``: tables and plots from run records only."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "leaderboard",
+        help="aggregate run records into Markdown/CSV tables with bootstrap intervals and PNG plots",
+        description="Read run records (JSON files, searched recursively under each RESULTS folder) and write "
+        "leaderboard.md, leaderboard.csv, intervals.png and curves.png under --out.",
+    )
+    p.add_argument("results", nargs="+", help="run record files or folders holding them")
+    p.add_argument("--out", required=True, help="output folder, e.g. leaderboards/NAME/")
+    p.add_argument("--title", default=None, help="heading of the Markdown table (default: the folder name)")
+    p.add_argument("--summary", default=None, help="a paragraph placed under the header (e.g. the verdict)")
+    p.add_argument("--reps", type=int, default=10_000, help="bootstrap replicates (default 10000)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from offshift.leaderboard import write_leaderboard
+    from offshift.records import load_records
+
+    records = load_records(args.results)
+    out = Path(args.out)
+    rows = write_leaderboard(
+        records,
+        out,
+        title=args.title or out.name or "leaderboard",
+        command=args.command_line,
+        summary=args.summary,
+        reps=args.reps,
+        plots=not args.no_plots,
+    )
+    print(f"wrote {out / 'leaderboard.md'} and {out / 'leaderboard.csv'}: {len(rows)} rows from {len(records)} records")
+    return 0

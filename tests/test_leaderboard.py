@@ -1,0 +1,92 @@
+import csv
+
+import numpy as np
+import pytest
+
+from offshift.cli import main
+from offshift.leaderboard import build_rows, check, write_leaderboard
+from offshift.records import DatasetInfo, EvalPoint, RunRecord
+
+
+def rec(shift, seed, score, *, task="offshift/hopper-medium-v0", algo="bcq", mode="plain", status="completed"):
+    point = EvalPoint(step=100, mean_return=10 * score, std_return=0.0, normalized_score=score,
+                      returns=(10 * score,), lengths=(1000,))
+    return RunRecord(
+        run_key=f"k{shift}{seed}{task}{algo}{mode}", group_key="g", algorithm=algo, kind="offline",
+        env_id="Hopper-v5", preset="small", shift=shift, shifts=(shift,), terminal_mode=mode, seed=seed,
+        dataset=DatasetInfo(dataset_id=task, source=task, checksum="sha256:x", env_id="Hopper-v5",
+                            transitions=10, episodes=1),
+        curve=(point,), final=point if status == "completed" else None, status=status, steps_done=100,
+        command="offshift train ...",
+    )
+
+
+def sweep(scores_by_shift):
+    return [rec(b, s, v) for b, vals in scores_by_shift.items() for s, v in enumerate(vals)]
+
+
+def test_rows_aggregate_known_inputs():
+    rows, skipped = build_rows(sweep({0.0: [0, 1, 2, 3], 8.0: [10, 20, 30, 40]}) + [rec(8.0, 9, 0, status="failed")], reps=500)
+    assert len(skipped) == 1
+    by = {r.key.shift: r for r in rows}
+    assert set(by) == {"0", "+8"}
+    assert by["+8"].mean[0] == pytest.approx(25.0)
+    assert by["+8"].iqm[0] == pytest.approx(25.0)  # middle half of 10,20,30,40
+    assert by["+8"].seeds == (0, 1, 2, 3)
+    assert by["+8"].p_improve[0] == 1.0  # every +8 run beats every 0 run
+    assert by["0"].p_improve is None
+    assert by["+8"].mean[1] <= 25.0 <= by["+8"].mean[2]
+
+
+def test_duplicate_seed_is_an_error():
+    from offshift.leaderboard import LeaderboardError
+
+    with pytest.raises(LeaderboardError, match="seed"):
+        build_rows([rec(0.0, 1, 1.0), rec(0.0, 1, 2.0)])
+
+
+def test_write_leaderboard_files(tmp_path):
+    rows = write_leaderboard(sweep({0.0: [0, 1, 2], -8.0: [-5, -4, -3], 8.0: [5, 6, 7]}), tmp_path / "lb",
+                             title="t", command="offshift leaderboard x", reps=300)
+    md = (tmp_path / "lb" / "leaderboard.md").read_text()
+    assert "offshift leaderboard x" in md and "Better than b = 0" in md
+    assert "interval above 0.5): +8." in md
+    assert "Worse (interval below 0.5): -8." in md
+    assert (tmp_path / "lb" / "intervals.png").stat().st_size > 1000
+    assert (tmp_path / "lb" / "curves.png").stat().st_size > 1000
+    table = list(csv.DictReader(open(tmp_path / "lb" / "leaderboard.csv")))
+    assert [r["shift"] for r in table] == ["-8", "0", "+8"]  # sorted by shift value
+    assert len(rows) == 3
+
+
+def test_check_passes_and_fails(tmp_path):
+    ref = sweep({0.0: [0, 1, 2, 3], 8.0: [10, 11, 12, 13]})
+    write_leaderboard(ref, tmp_path / "ref", title="ref", reps=300, plots=False)
+    same = check(sweep({0.0: [0, 1, 2, 3], 8.0: [10, 11, 12, 13]}), tmp_path / "ref")
+    assert {r.status for r in same} == {"ok"}
+    worse = check(sweep({0.0: [0, 1, 2, 3], 8.0: [0, 1, 0, 1]}), tmp_path / "ref")
+    assert {r.key.shift: r.status for r in worse} == {"0": "ok", "+8": "regressed"}
+
+
+def test_cli_leaderboard_and_check(tmp_path, capsys):
+    good, bad = tmp_path / "good", tmp_path / "bad"
+    for folder, vals in ((good, [10, 11, 12]), (bad, [0, 0, 1])):
+        folder.mkdir()
+        for r in sweep({0.0: [0, 1, 2], 8.0: vals}):
+            r.save(folder / f"{r.run_key}.json")
+    assert main(["leaderboard", str(good), "--out", str(tmp_path / "lb"), "--reps", "200", "--no-plots"]) == 0
+    assert "offshift leaderboard" in (tmp_path / "lb" / "leaderboard.md").read_text()
+    assert main(["check", str(good), "--against", str(tmp_path / "lb")]) == 0
+    capsys.readouterr()
+    assert main(["check", str(bad), "--against", str(tmp_path / "lb")]) == 1
+    err = capsys.readouterr().err
+    assert "REGRESSED" in err and "shift=+8" in err
+
+
+def test_cli_check_missing_reference_exit_2(tmp_path, capsys):
+    folder = tmp_path / "r"
+    folder.mkdir()
+    rec(0.0, 0, 1.0).save(folder / "a.json")
+    assert main(["check", str(folder), "--against", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "leaderboard.csv" in err[0]
