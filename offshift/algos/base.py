@@ -39,3 +39,26 @@ class Agent(Protocol):
         ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+@runtime_checkable
+class OnlineAgent(Agent, Protocol):
+    """What the online collector (:mod:`offshift.online`) needs on top of :class:`Agent`.
+
+    The collector drives one policy (``num_policies == 1``) in one env and writes each
+    transition into the buffer with ``members`` reward columns, column m relabeled once with
+    ``reward_shifts[m]`` (``k*r + b``), plus ``num_masks`` bootstrap-mask columns.
+    """
+
+    reward_shifts: tuple[float, ...]
+    """The shift ``b_m`` of each reward column (``len == members``)."""
+    num_masks: int
+    """Bootstrap-mask columns the buffer stores (0: no masks)."""
+
+    def explore(self, observation: torch.Tensor, *, step: int) -> torch.Tensor:
+        """One exploratory action ``[*act]`` for one observation ``[*obs]`` at global env step ``step``."""
+        ...
+
+    def end_episode(self, *, step: int) -> None:
+        """The collector finished an episode at global env step ``step`` (switch rules live here)."""
+        ...

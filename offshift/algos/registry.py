@@ -11,6 +11,7 @@ Every algorithm module offers:
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from dataclasses import dataclass
 from types import ModuleType
@@ -36,6 +37,24 @@ def algorithm_module(name: str, *, kind: str | None = None) -> ModuleType:
     if name not in table:
         raise ConfigError(f"unknown algorithm '{name}'; choose one of {', '.join(sorted(table))}")
     return importlib.import_module(table[name])
+
+
+def make_config(name: str, preset: str = "paper", **overrides: Any) -> Any:
+    """``Config`` for algorithm ``name``: the name's implied fields, then a preset, then overrides.
+
+    A module serving several names (td3.py: td3, ensemble-td3, bootstrapped-td3, rrs)
+    lists each name's implied fields in ``NAME_DEFAULTS`` (e.g. ``{"variant": "rrs"}``).
+    """
+    module = algorithm_module(name)
+    presets = getattr(module, "PRESETS", {"paper": {}})
+    if preset not in presets:
+        raise ConfigError(f"unknown preset '{preset}' for '{name}'; choose one of {', '.join(sorted(presets))}")
+    implied = getattr(module, "NAME_DEFAULTS", {}).get(name, {})
+    fields = {f.name for f in dataclasses.fields(module.Config)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ConfigError(f"'{name}' has no option {', '.join(unknown)}; its options are {', '.join(sorted(fields))}")
+    return module.Config(**{**implied, **presets[preset], **overrides})
 
 
 @dataclass(frozen=True, kw_only=True)

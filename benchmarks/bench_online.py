@@ -1,0 +1,112 @@
+"""Throughput of the online algorithms: gradient updates/s and environment steps/s.
+
+    python benchmarks/bench_online.py                 # CPU, one thread, the paper's sizes
+    python benchmarks/bench_online.py --device cuda --threads 4
+
+Measured, in one process so the ratios compare like with like:
+
+* updates/s -- ``agent.update(buffer.sample(batch))`` on a buffer pre-filled with real
+  transitions, at the authors' network sizes and batch sizes (TD3 256-256 / batch 256;
+  DQN 64-64 / batch 64; RND 4x512). TD3 and RRS alternate in rounds so that machine noise
+  hits both alike; the RRS/TD3 cost ratio is the ratio of their median time per update.
+* env-steps/s -- ``collector.collect`` with the agent acting (exploration noise or
+  epsilon-greedy, buffer insert included; warm-up excluded), without updates.
+
+Hopper-v5 serves the TD3 family, MountainCar-v0 DQN and RND. Nothing here is a result to
+quote without the machine it ran on: the script prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import torch
+
+from offshift.online import build
+
+CASES = [
+    # label, algo, env, overrides
+    ("TD3", "td3", "Hopper-v5", {}),
+    ("RRS K=3", "rrs", "Hopper-v5", {}),
+    ("RRS K=7", "rrs", "Hopper-v5", {"num_critics": 7}),
+    ("DQN", "dqn", "MountainCar-v0", {}),
+    ("RND", "rnd", "MountainCar-v0", {}),
+]
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def setup(algo: str, env_id: str, overrides: dict, device: str, fill: int):
+    s = build(algo, env_id, seed=0, device=device, buffer_size=fill, overrides={**overrides, "start_steps": fill})
+    s.collector.collect(s.agent, s.buffer, fill)  # uniform random actions fill the buffer
+    s.collector.random_steps = 0  # from here on the agent acts
+    return s
+
+
+def time_updates(s, n: int, device: torch.device) -> float:
+    """Seconds per update (median of 5 blocks of n/5 updates)."""
+    bs = s.config.batch_size
+    for _ in range(10):  # warm-up (allocator, first kernels)
+        s.agent.update(s.buffer.sample(bs))
+    blocks = []
+    for _ in range(5):
+        _sync(device)
+        t = time.perf_counter()
+        for _ in range(max(1, n // 5)):
+            s.agent.update(s.buffer.sample(bs))
+        _sync(device)
+        blocks.append((time.perf_counter() - t) / max(1, n // 5))
+    return statistics.median(blocks)
+
+
+def time_env_steps(s, n: int) -> float:
+    s.collector.collect(s.agent, s.buffer, 10)
+    t = time.perf_counter()
+    s.collector.collect(s.agent, s.buffer, n)
+    return (time.perf_counter() - t) / n
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--updates", type=int, default=300, help="timed updates per algorithm")
+    p.add_argument("--env-steps", type=int, default=1000, help="timed env steps per algorithm")
+    p.add_argument("--fill", type=int, default=5000, help="transitions collected before timing")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+
+    print(f"# offshift online throughput | torch {torch.__version__} | {platform.processor() or platform.machine()} "
+          f"| device {device}{' ' + torch.cuda.get_device_name(device) if device.type == 'cuda' else ''} "
+          f"| threads {torch.get_num_threads()}")
+    setups = {label: setup(algo, env, ov, args.device, args.fill) for label, algo, env, ov in CASES}
+
+    # TD3 and RRS K=3 alternate in rounds: the ratio is measured under the same conditions.
+    rounds = {"TD3": [], "RRS K=3": []}
+    for _ in range(3):
+        for label in rounds:
+            rounds[label].append(time_updates(setups[label], args.updates // 3, device))
+    per_update = {label: statistics.median(v) for label, v in rounds.items()}
+    for label in ("RRS K=7", "DQN", "RND"):
+        per_update[label] = time_updates(setups[label], args.updates, device)
+
+    print(f"{'algorithm':<10} {'env':<16} {'batch':>5} {'updates/s':>10} {'env-steps/s':>12}")
+    for label, algo, env, _ in CASES:
+        s = setups[label]
+        sps = 1.0 / time_env_steps(s, args.env_steps)
+        print(f"{label:<10} {env:<16} {s.config.batch_size:>5} {1.0 / per_update[label]:>10.1f} {sps:>12.1f}")
+    r3 = per_update["RRS K=3"] / per_update["TD3"]
+    r7 = per_update["RRS K=7"] / per_update["TD3"]
+    print(f"RRS K=3 / TD3 update cost: {r3:.2f}x (target <= 1.3x; the paper: ~ a sqrt(3)-wider network)")
+    print(f"RRS K=7 / TD3 update cost: {r7:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,388 @@
+"""DQN with an optional reward shift, and DQN + RND (Random Network Distillation).
+
+DQN (Mnih et al., 2015) as the paper runs it (Sun et al., appendix C): a Q-network of
+three fully connected layers with 64 hidden units, ReLU and a linear output, Adam with
+learning rate 1e-3, epsilon-greedy exploration and a target network::
+
+    y = r_b + gamma * (1 - terminated) * max_a' Q'(s', a'),     L = huber(Q(s, a) - y)
+
+``r_b = r + shift`` is reward column m of the batch, written once at insert by the
+collector (``--shift -0.5`` is the paper's "DQN -0.5"). The member axis holds M Q-networks
+(one per shift of a sweep, initialised identically so that the shift is the only
+difference); online collection drives M = 1.
+
+Hyper-parameters the paper does not state come from the authors' release
+(holarissun/RewardShifting, ``Exploration-RND/dqn_rnd.py`` and its README's commands):
+batch 64, one update per env step from the first step, Huber loss (``smooth_l1_loss``),
+target network Polyak-averaged with rate 0.05 after every update, epsilon =
+0.05 + 0.85 exp(-t/200) (t = env steps), gamma 0.98, replay 1e6. The ``cleanrl`` preset
+swaps in CleanRL ``dqn.py``'s classic-control schedule instead (hard target copy every
+500 env steps, linear epsilon 1 -> 0.05, MSE, 10k warm-up; see :data:`PRESETS`).
+
+RND (Burda et al., 2018b) for DQN, paper section 4.3.2 / 5.3: a fixed, randomly
+initialised target network f and a predictor f^ trained to match it; the intrinsic
+bonus of a transition is the predictor's error ``|| f^(s') - f(s') ||^2`` clipped to
+``[0, rnd_bonus_clip]`` (the release clamps the error to [-1, 1]; it is >= 0), added to
+the task reward: ``y = (r + shift) + bonus + gamma ...``. "RND -1.0" / "RND -1.5" are
+``rnd`` with ``shift=-1.0`` / ``-1.5``; vanilla RND is ``shift=0``.
+
+Choices, each documented because paper and release disagree or are silent:
+
+* Networks: 4 fully connected layers, 512 units, ReLU (paper C: "two 4-layer fully
+  connected neural networks with 512 units"): hidden (512, 512, 512), output 512.
+  The paper adds "a softmax activation for the output layer"; the release has that line
+  commented out (``#y = self.softmax(y)``). With a softmax over 512 outputs both nets emit
+  near-uniform distributions, the squared error is ~1e-6 and the bonus vanishes, so the
+  default follows the release (linear output); ``rnd_softmax=True`` gives the paper's text.
+* Where the bonus enters: at *sample time*, recomputed for every minibatch row from the
+  current predictor (the standard for RND with off-policy replay): the bonus of a state
+  falls as the predictor learns it, so a bonus frozen at insert time (as the release does)
+  would keep paying stale novelty for states visited long ago. The shift itself is still
+  applied once, in the reward columns.
+* Which state: the next state s' (Burda et al.: the novelty of where the action leads);
+  the release scores the current state s (``rnd_input="current"`` reproduces that).
+* Predictor loss: mean over the batch of the per-row squared error (summed over the 512
+  outputs); the release sums over the batch as well, which Adam's scale invariance makes
+  equivalent up to epsilon. No observation or bonus normalisation (the release has none).
+* The predictor's gradients are cleared before every step. The release calls
+  ``backward(); step()`` without ``zero_grad()`` on the RND optimizer, so its gradients
+  accumulate over the whole run; that is not copied.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from offshift.algos.registry import Spaces
+from offshift.buffer import Batch
+from offshift.errors import ConfigError
+from offshift.nets import VectorizedMLP, expand_members, member_generators, soft_update
+
+LOSSES = ("huber", "mse")
+EPS_SCHEDULES = ("exponential", "linear")
+RND_INPUTS = ("next", "current")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Config:
+    """DQN / DQN+RND. Defaults: the paper's appendix C, else the authors' release (module docstring)."""
+
+    rnd: bool = False
+    """Add the RND intrinsic bonus to the task reward (algorithm name 'rnd')."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Q-network hidden widths (paper C: 3-layer fully connected, 64 hidden units, ReLU)."""
+    lr: float = 1e-3
+    """Adam learning rate of the Q-network (paper C: 0.001)."""
+    gamma: float = 0.98
+    """Discount (release README commands: --gamma 0.98)."""
+    batch_size: int = 64
+    """Minibatch size (release dqn_rnd.py: batch_size = 64)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity (release README commands: --buffer_size 1000000)."""
+    start_steps: int = 0
+    """Uniform random actions and no updates for this many env steps (release: none)."""
+    train_frequency: int = 1
+    """Env steps per update (release: one update_model() per env step)."""
+    target_tau: float = 0.05
+    """Target Polyak rate per target update (release: 0.05 every step; 1.0 = hard copy)."""
+    target_update_period: int = 1
+    """Updates between target updates (release: 1)."""
+    loss: str = "huber"
+    """TD loss: huber (release: F.smooth_l1_loss) or mse (CleanRL)."""
+    eps_start: float = 0.9
+    """Initial epsilon (release: epsi_high = 0.9)."""
+    eps_end: float = 0.05
+    """Final epsilon (release: epsi_low = 0.05)."""
+    eps_decay: float = 200.0
+    """Exponential: time constant in env steps (release: decay = 200); linear: steps to reach eps_end."""
+    eps_schedule: str = "exponential"
+    """exponential: end + (start-end) exp(-t/decay) (release); linear: CleanRL's linear_schedule."""
+    shift: float = 0.0
+    """Reward shift b of the single member (paper: DQN -0.5, RND -1.0, RND -1.5)."""
+    shifts: tuple[float, ...] | None = None
+    """A sweep: one member per shift (overrides shift; online collection needs one member)."""
+    rnd_hidden: tuple[int, ...] = (512, 512, 512)
+    """RND target/predictor hidden widths (paper C: 4-layer fully connected, 512 units)."""
+    rnd_out: int = 512
+    """RND output width (release RND.py: NN(obs, 512, 512))."""
+    rnd_lr: float = 1e-4
+    """Adam learning rate of the RND predictor (paper C: 0.0001)."""
+    rnd_softmax: bool = False
+    """Softmax on both RND outputs (paper C's text; the release comments it out)."""
+    rnd_bonus_clip: float = 1.0
+    """Upper clip of the bonus (release: clamp(-1.0, 1.0) of a non-negative error)."""
+    rnd_input: str = "next"
+    """State the bonus scores: next (Burda et al.) or current (the release)."""
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "rnd_hidden"):
+            widths = getattr(self, name)
+            if not widths or any(int(h) < 1 for h in widths):
+                raise ConfigError(f"{name} must be a non-empty tuple of positive widths, got {widths}")
+            object.__setattr__(self, name, tuple(int(h) for h in widths))
+        for name in ("lr", "rnd_lr", "eps_decay", "rnd_bonus_clip"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("batch_size", "buffer_size", "train_frequency", "target_update_period", "rnd_out"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.start_steps < 0:
+            raise ConfigError(f"start_steps must be >= 0, got {self.start_steps}")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ConfigError(f"gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 < self.target_tau <= 1.0:
+            raise ConfigError(f"target_tau must be in (0, 1], got {self.target_tau}")
+        if not (0.0 <= self.eps_end <= 1.0 and 0.0 <= self.eps_start <= 1.0):
+            raise ConfigError(f"eps_start and eps_end must be in [0, 1], got {self.eps_start}, {self.eps_end}")
+        if self.loss not in LOSSES:
+            raise ConfigError(f"loss must be one of {', '.join(LOSSES)}, got '{self.loss}'")
+        if self.eps_schedule not in EPS_SCHEDULES:
+            raise ConfigError(f"eps_schedule must be one of {', '.join(EPS_SCHEDULES)}, got '{self.eps_schedule}'")
+        if self.rnd_input not in RND_INPUTS:
+            raise ConfigError(f"rnd_input must be one of {', '.join(RND_INPUTS)}, got '{self.rnd_input}'")
+        if not math.isfinite(self.shift):
+            raise ConfigError(f"shift must be finite, got {self.shift}")
+        if self.shifts is not None:
+            object.__setattr__(self, "shifts", tuple(float(b) for b in self.shifts))
+            if len(self.shifts) < 1 or not all(math.isfinite(b) for b in self.shifts):
+                raise ConfigError(f"shifts must be a non-empty tuple of finite numbers, got {self.shifts}")
+            if self.shift != 0.0:
+                raise ConfigError("give either shift (one member) or shifts (a sweep), not both")
+
+    @property
+    def reward_shifts(self) -> tuple[float, ...]:
+        return self.shifts if self.shifts is not None else (float(self.shift),)
+
+    def epsilon(self, step: int) -> float:
+        """Exploration rate at global env step ``step``."""
+        if self.eps_schedule == "exponential":
+            return self.eps_end + (self.eps_start - self.eps_end) * math.exp(-float(step) / self.eps_decay)
+        frac = float(step) / self.eps_decay
+        return self.eps_end if frac >= 1.0 else self.eps_start + frac * (self.eps_end - self.eps_start)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # The paper's scale already runs in minutes; only the replay capacity is reduced.
+    "small": {"buffer_size": 100_000},
+    # CleanRL dqn.py (classic control) schedule on the paper's 64-64 network: lr 2.5e-4,
+    # batch 128, buffer 10k, gamma 0.99, train every 10 steps, hard target copy every 500
+    # env steps (= 50 updates), learning starts at 10k, epsilon 1 -> 0.05 linearly over
+    # 250k steps (exploration_fraction 0.5 of 500k), MSE loss.
+    "cleanrl": {
+        "lr": 2.5e-4,
+        "batch_size": 128,
+        "buffer_size": 10_000,
+        "gamma": 0.99,
+        "train_frequency": 10,
+        "target_tau": 1.0,
+        "target_update_period": 50,
+        "start_steps": 10_000,
+        "eps_start": 1.0,
+        "eps_end": 0.05,
+        "eps_decay": 250_000.0,
+        "eps_schedule": "linear",
+        "loss": "mse",
+    },
+}
+
+NAME_DEFAULTS: dict[str, dict[str, Any]] = {"dqn": {"rnd": False}, "rnd": {"rnd": True}}
+
+
+def make(
+    config: Config,
+    spaces: Spaces,
+    *,
+    members: int | None = None,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+    init_offsets: torch.Tensor | None = None,
+) -> "DQNAgent":
+    """Build a DQN(+RND) agent with one member per entry of ``config.reward_shifts``."""
+    name = "rnd" if config.rnd else "dqn"
+    if not spaces.discrete:
+        raise ConfigError(
+            f"algorithm '{name}' needs a discrete action space, got a continuous {spaces.action_dim}-dimensional one"
+        )
+    M = len(config.reward_shifts)
+    if members is not None and members != M:
+        raise ConfigError(f"'{name}' has {M} member(s) (one per shift); members={members} disagrees")
+    return DQNAgent(config, spaces, seed=seed, device=device, init_offsets=init_offsets)
+
+
+class DQNAgent:
+    """Q-networks for M shifts (one vectorized model), target, optimizer, optional RND."""
+
+    def __init__(
+        self,
+        config: Config,
+        spaces: Spaces,
+        *,
+        seed: int,
+        device: str | torch.device,
+        init_offsets: torch.Tensor | None,
+    ) -> None:
+        self.config = config
+        self.device = torch.device(device)
+        self.reward_shifts = config.reward_shifts
+        M = len(self.reward_shifts)
+        self.members = M
+        self.num_policies = M
+        self.num_masks = 0
+        self.num_actions = spaces.action_dim
+        obs_dim = spaces.obs_dim
+
+        # Members start identical (shared generators): in a sweep the shift is the only difference.
+        self.q = VectorizedMLP(
+            obs_dim, config.hidden, self.num_actions, M, member_generators(seed, M, shared=True, stream=0)
+        ).to(self.device)
+        if init_offsets is not None:
+            off = torch.as_tensor(init_offsets, dtype=torch.float32).reshape(-1)
+            if off.numel() not in (1, M):
+                raise ConfigError(f"init_offsets has {off.numel()} values, expected {M} (one per member)")
+            self.q.add_output_bias(off.expand(M).to(self.device))
+        self.q_target = copy.deepcopy(self.q)
+        for p in self.q_target.parameters():
+            p.requires_grad_(False)
+        self.opt = torch.optim.Adam(self.q.parameters(), lr=config.lr)
+
+        self.rnd_target: VectorizedMLP | None = None
+        self.rnd_predictor: VectorizedMLP | None = None
+        if config.rnd:
+            self.rnd_target = VectorizedMLP(
+                obs_dim, config.rnd_hidden, config.rnd_out, 1, member_generators(seed, 1, shared=False, stream=2)
+            ).to(self.device)
+            for p in self.rnd_target.parameters():
+                p.requires_grad_(False)  # fixed random network
+            self.rnd_predictor = VectorizedMLP(
+                obs_dim, config.rnd_hidden, config.rnd_out, 1, member_generators(seed, 1, shared=False, stream=3)
+            ).to(self.device)
+            self.rnd_opt = torch.optim.Adam(self.rnd_predictor.parameters(), lr=config.rnd_lr)
+
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed) * 1_000_003 + 201)
+        self.updates = 0
+        self.epsilon = config.epsilon(0)
+
+    # -- pieces -------------------------------------------------------------------------
+    def rnd_error(self, states: torch.Tensor) -> torch.Tensor:
+        """``|| f^(s) - f(s) ||^2`` per row: ``[B, obs] -> [B]`` (differentiable in the predictor)."""
+        assert self.rnd_target is not None and self.rnd_predictor is not None
+        x = states.unsqueeze(0)  # [1, B, obs]
+        with torch.no_grad():
+            target = self.rnd_target(x)  # [1, B, out]
+        pred = self.rnd_predictor(x)  # [1, B, out]
+        if self.config.rnd_softmax:
+            target, pred = F.softmax(target, dim=-1), F.softmax(pred, dim=-1)
+        return (pred - target).pow(2).sum(-1)[0]  # [B]
+
+    def bonus(self, states: torch.Tensor) -> torch.Tensor:
+        """Intrinsic bonus ``clip(error, 0, rnd_bonus_clip)`` from the current predictor: ``[B]``."""
+        with torch.no_grad():
+            return self.rnd_error(states).clamp(0.0, self.config.rnd_bonus_clip)
+
+    def _rnd_states(self, batch: Batch) -> torch.Tensor:
+        return batch.next_observations if self.config.rnd_input == "next" else batch.observations
+
+    @torch.no_grad()
+    def td_target(self, batch: Batch, bonus: torch.Tensor | None = None) -> torch.Tensor:
+        """``y[m, i] = r_m[i] (+ bonus[i]) + gamma (1 - d[i]) max_a Q'_m(s'_i, a)`` -> ``[M, B]``."""
+        q_next = self.q_target(expand_members(batch.next_observations, self.members)).max(-1).values  # [M, B]
+        rewards = batch.rewards.T  # [M, B]
+        assert rewards.shape == q_next.shape, (rewards.shape, q_next.shape)
+        if bonus is not None:
+            rewards = rewards + bonus.unsqueeze(0)
+        return rewards + self.config.gamma * (1.0 - batch.terminations) * q_next
+
+    # -- Agent protocol -----------------------------------------------------------------
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        cfg, M = self.config, self.members
+        metrics: dict[str, torch.Tensor] = {}
+        bonus = rnd_loss = None
+        if cfg.rnd:
+            err = self.rnd_error(self._rnd_states(batch))  # [B], before this step's predictor update
+            bonus = err.detach().clamp(0.0, cfg.rnd_bonus_clip)
+            rnd_loss = err.mean()
+
+        y = self.td_target(batch, bonus)  # [M, B]
+        actions = batch.actions.long().reshape(1, -1, 1).expand(M, -1, 1)  # [M, B, 1]
+        q = self.q(expand_members(batch.observations, M)).gather(-1, actions).squeeze(-1)  # [M, B]
+        if cfg.loss == "huber":
+            per_member = F.smooth_l1_loss(q, y, reduction="none").mean(-1)  # [M]
+        else:
+            per_member = (q - y).pow(2).mean(-1)  # [M]
+        loss = per_member.sum()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+
+        if rnd_loss is not None:
+            self.rnd_opt.zero_grad(set_to_none=True)  # cleared every step (the release accumulates)
+            rnd_loss.backward()
+            self.rnd_opt.step()
+            metrics["rnd_loss"] = rnd_loss.detach()
+            metrics["bonus"] = bonus.mean()  # type: ignore[union-attr]
+
+        self.updates += 1
+        if self.updates % cfg.target_update_period == 0:
+            soft_update(self.q_target, self.q, cfg.target_tau)
+        metrics.update({"loss": per_member.detach(), "q": q.detach().mean(-1), "target": y.mean(-1)})
+        return metrics
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, *, explore: bool = False) -> torch.Tensor:
+        """``[M, B, obs] -> [M, B]`` int64 greedy actions (epsilon-greedy at the last explore step)."""
+        assert observations.dim() == 3 and observations.shape[0] == self.members, observations.shape
+        greedy = self.q(observations.to(self.device, torch.float32)).argmax(-1)  # [M, B]
+        if not explore:
+            return greedy
+        u = torch.rand(greedy.shape, generator=self.generator, device=self.device)
+        rand = torch.randint(0, self.num_actions, greedy.shape, generator=self.generator, device=self.device)
+        return torch.where(u < self.epsilon, rand, greedy)
+
+    @torch.no_grad()
+    def explore(self, observation: torch.Tensor, *, step: int) -> torch.Tensor:
+        """Epsilon-greedy action (scalar int64) of member 0 at global env step ``step``."""
+        self.epsilon = self.config.epsilon(step)
+        obs = observation.reshape(1, 1, -1).expand(self.members, 1, -1)  # [M, 1, obs]
+        return self.act(obs, explore=True)[0, 0]
+
+    def end_episode(self, *, step: int) -> None:
+        return None
+
+    def state_dict(self) -> dict[str, Any]:
+        state: dict[str, Any] = {
+            "q": self.q.state_dict(),
+            "q_target": self.q_target.state_dict(),
+            "opt": self.opt.state_dict(),
+            "generator": self.generator.get_state(),
+            "updates": self.updates,
+            "epsilon": self.epsilon,
+        }
+        if self.config.rnd:
+            assert self.rnd_target is not None and self.rnd_predictor is not None
+            state.update(
+                rnd_target=self.rnd_target.state_dict(),
+                rnd_predictor=self.rnd_predictor.state_dict(),
+                rnd_opt=self.rnd_opt.state_dict(),
+            )
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.q.load_state_dict(state["q"])
+        self.q_target.load_state_dict(state["q_target"])
+        self.opt.load_state_dict(state["opt"])
+        self.generator.set_state(state["generator"])
+        self.updates = int(state["updates"])
+        self.epsilon = float(state["epsilon"])
+        if self.config.rnd:
+            assert self.rnd_target is not None and self.rnd_predictor is not None
+            self.rnd_target.load_state_dict(state["rnd_target"])
+            self.rnd_predictor.load_state_dict(state["rnd_predictor"])
+            self.rnd_opt.load_state_dict(state["rnd_opt"])

@@ -1,0 +1,422 @@
+"""Online training: a collector feeding the shared Buffer, on the shared Trainer.
+
+The :class:`Collector` is the only difference between offline and online training
+(:class:`offshift.train.Trainer` calls ``collect(agent, buffer, steps)`` before its
+updates). It
+
+* acts with ``agent.explore(obs, step=t)`` -- or uniformly at random while
+  ``t < random_steps`` (TD3's ``start_timesteps``), from its own numpy generator;
+* stores ``(s, a, [k*r + b_m]_m, s', terminated)``: one reward column per agent member,
+  relabeled once here with the agent's ``reward_shifts`` by
+  :func:`offshift.relabel.shifted_rewards`, the function the offline relabel uses, plus
+  Bernoulli(``mask_prob``) bootstrap masks when the agent asks for them (``num_masks``);
+* handles terminations and truncations as gymnasium defines them. The env is a single,
+  non-vector env (no autoreset), so ``s'`` of an episode's last step is the true final
+  observation. Only ``terminated`` is stored as a terminal: a time-limit truncation is an
+  ordinary transition whose TD target bootstraps through ``s'``;
+* reports each finished episode's raw task return (no shift, no intrinsic bonus) and
+  calls ``agent.end_episode(step=t)``, where the agent's switch rule lives.
+
+Episode ``e`` is reset with a seed derived from ``(run seed, e)``, so a run is a pure
+function of its seed. Resume is exact: the checkpoint holds the counters, the generator
+state and the actions of the unfinished episode; loading resets that episode with its
+seed and replays the actions (the supported envs are deterministic given seed and
+actions), then checks that the replay reached the saved observation.
+
+:func:`build` wires algorithm + env + collector + buffer; :func:`train_online` runs it on
+the Trainer (checkpoints, resume, evaluation of the raw task return, run records).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from offshift.algos.base import OnlineAgent
+from offshift.algos.registry import Spaces, algorithm_module, make_config
+from offshift.buffer import Buffer
+from offshift.envs import check_algorithm_spaces, env_spaces, make_env
+from offshift.errors import CheckpointError, ConfigError, DatasetError
+from offshift.relabel import check_shift_args, shifted_rewards
+from offshift.train import EpisodeStats, TrainerConfig
+
+_RESET_STREAM = 1
+_ACTION_STREAM = 2
+
+
+class Collector:
+    """Steps one env with one agent's exploratory policy and fills a :class:`Buffer`."""
+
+    def __init__(
+        self,
+        env_id: str,
+        *,
+        seed: int,
+        random_steps: int = 0,
+        env_kwargs: Mapping[str, Any] | None = None,
+        scale: float = 1.0,
+        terminal_mode: str = "plain",
+        gamma: float | None = None,
+        mask_prob: float = 0.5,
+        env: gym.Env | None = None,
+    ) -> None:
+        if random_steps < 0:
+            raise ConfigError(f"random_steps must be >= 0, got {random_steps}")
+        if not 0.0 < mask_prob <= 1.0:
+            raise ConfigError(f"mask_prob must be in (0, 1], got {mask_prob}")
+        check_shift_args(0.0, scale, terminal_mode, gamma)
+        self.env_id = env_id
+        self.env = env if env is not None else make_env(env_id, env_kwargs=dict(env_kwargs or {}))
+        self.spaces: Spaces = env_spaces(self.env)
+        self.seed = int(seed)
+        self.random_steps = int(random_steps)
+        self.scale, self.terminal_mode, self.gamma = float(scale), terminal_mode, gamma
+        self.mask_prob = float(mask_prob)
+        self.rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([self.seed, _ACTION_STREAM])))
+        self.steps = 0
+        self.episodes = 0
+        self._obs: np.ndarray | None = None
+        self._ep_return = 0.0
+        self._ep_actions: list[np.ndarray] = []
+
+    # -- helpers ------------------------------------------------------------------------
+    def episode_seed(self, episode: int) -> int:
+        """Reset seed of episode ``episode``: a pure function of (run seed, episode index)."""
+        return int(np.random.SeedSequence([self.seed, _RESET_STREAM, int(episode)]).generate_state(1)[0])
+
+    def make_buffer(self, agent: OnlineAgent, capacity: int, *, device: str | torch.device = "cpu", seed: int | None = None) -> Buffer:
+        """A buffer shaped for this env and ``agent`` (reward columns, masks, action dtype)."""
+        act_shape: tuple[int, ...] = () if self.spaces.discrete else (self.spaces.action_dim,)
+        return Buffer(
+            capacity,
+            self.spaces.obs_shape,
+            act_shape,
+            num_rewards=agent.members,
+            discrete_actions=self.spaces.discrete,
+            num_masks=agent.num_masks,
+            device=device,
+            seed=self.seed if seed is None else seed,
+        )
+
+    def reward_row(self, reward: float, terminated: bool, shifts: Sequence[float]) -> np.ndarray:
+        """``[k*r + b_m]_m`` as float32, by the offline relabel's own function."""
+        r = np.array([reward], dtype=np.float64)
+        d = np.array([terminated])
+        cols = [
+            shifted_rewards(r, d, shift=b, scale=self.scale, terminal_mode=self.terminal_mode, gamma=self.gamma)[0]
+            for b in shifts
+        ]
+        return np.asarray(cols, dtype=np.float32)
+
+    def _random_action(self) -> np.ndarray:
+        if self.spaces.discrete:
+            return np.asarray(self.rng.integers(self.spaces.action_dim), dtype=np.int64)
+        low = np.asarray(self.spaces.action_low, dtype=np.float64)
+        high = np.asarray(self.spaces.action_high, dtype=np.float64)
+        return self.rng.uniform(low, high).astype(np.float32)
+
+    def _env_action(self, action: np.ndarray) -> Any:
+        return int(action) if self.spaces.discrete else action
+
+    def _check_finite(self, what: str, value: Any) -> None:
+        if not np.all(np.isfinite(value)):
+            shown = value if np.ndim(value) == 0 else "an array with NaN/inf"
+            raise DatasetError(
+                f"env '{self.env_id}' returned a non-finite {what} ({shown}) at env step {self.steps} "
+                f"(episode {self.episodes}); check the env and its reward/observation wrappers"
+            )
+
+    def _reset(self) -> np.ndarray:
+        obs, _ = self.env.reset(seed=self.episode_seed(self.episodes))
+        obs = np.asarray(obs, dtype=np.float32)
+        self._check_finite("observation", obs)
+        self._ep_return, self._ep_actions = 0.0, []
+        return obs
+
+    def check_agent(self, agent: OnlineAgent, buffer: Buffer) -> None:
+        if agent.num_policies != 1:
+            raise ConfigError(
+                f"online collection drives one policy, the agent has {agent.num_policies} "
+                "(a sweep over shifts: run one process per shift)"
+            )
+        if len(agent.reward_shifts) != agent.members or buffer.rewards.shape[1] != agent.members:
+            raise ConfigError(
+                f"buffer has {buffer.rewards.shape[1]} reward column(s), agent has {agent.members} member(s) "
+                f"and {len(agent.reward_shifts)} shift(s); they must agree"
+            )
+        if agent.num_masks and (buffer.masks is None or buffer.masks.shape[1] != agent.num_masks):
+            raise ConfigError(f"the agent needs {agent.num_masks} bootstrap-mask column(s) in the buffer")
+
+    # -- the Trainer's collector protocol -----------------------------------------------
+    def collect(self, agent: OnlineAgent, buffer: Buffer, steps: int) -> list[EpisodeStats]:
+        """Take ``steps`` env steps, store every transition, return the episodes that finished."""
+        self.check_agent(agent, buffer)
+        finished: list[EpisodeStats] = []
+        shifts = tuple(agent.reward_shifts)
+        for _ in range(int(steps)):
+            obs = self._obs if self._obs is not None else self._reset()
+            if self.steps < self.random_steps:
+                action = self._random_action()
+            else:
+                action = agent.explore(torch.from_numpy(obs), step=self.steps).cpu().numpy()
+                action = action.astype(np.int64 if self.spaces.discrete else np.float32)
+            next_obs, reward, terminated, truncated, _ = self.env.step(self._env_action(action))
+            next_obs = np.asarray(next_obs, dtype=np.float32)
+            self._check_finite("reward", reward)
+            self._check_finite("observation", next_obs)
+            mask = None
+            if buffer.masks is not None:
+                mask = (self.rng.random(buffer.masks.shape[1]) < self.mask_prob).astype(np.float32)
+            # Only a termination stops bootstrapping; next_obs is the true final observation
+            # (single env, no autoreset), so a truncated transition bootstraps correctly.
+            rewards = self.reward_row(float(reward), bool(terminated), shifts)
+            buffer.add(obs, action, rewards, next_obs, bool(terminated), mask)
+            self.steps += 1
+            self._ep_return += float(reward)
+            self._ep_actions.append(action)
+            if terminated or truncated:
+                finished.append(EpisodeStats(episode_return=self._ep_return, length=len(self._ep_actions)))
+                self.episodes += 1
+                self._obs = None
+                self._ep_actions = []
+                agent.end_episode(step=self.steps)
+            else:
+                self._obs = next_obs
+        return finished
+
+    def state_dict(self) -> dict[str, Any]:
+        """Counters, generator state, and the unfinished episode (its actions and observation)."""
+        partial = self._obs is not None
+        return {
+            "steps": self.steps,
+            "episodes": self.episodes,
+            "rng": self.rng.bit_generator.state,
+            "episode_return": self._ep_return if partial else 0.0,
+            "episode_actions": torch.from_numpy(np.stack(self._ep_actions)) if partial else None,
+            "observation": torch.from_numpy(self._obs.copy()) if partial else None,  # type: ignore[union-attr]
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.steps = int(state["steps"])
+        self.episodes = int(state["episodes"])
+        self.rng.bit_generator.state = state["rng"]
+        self._obs = None
+        self._ep_return, self._ep_actions = 0.0, []
+        actions = state.get("episode_actions")
+        if actions is None:
+            return
+        # Rebuild the unfinished episode: reset with its seed, replay its actions.
+        obs = self._reset()
+        ret = 0.0
+        for a in actions.numpy():
+            obs, reward, terminated, truncated, _ = self.env.step(self._env_action(a))
+            ret += float(reward)
+            if terminated or truncated:
+                raise CheckpointError(f"collector checkpoint: replaying the unfinished episode of '{self.env_id}' ended it early")
+        obs = np.asarray(obs, dtype=np.float32)
+        saved = state["observation"].numpy()
+        if not np.array_equal(obs, saved) or ret != float(state["episode_return"]):
+            raise CheckpointError(
+                f"collector checkpoint: '{self.env_id}' is not deterministic under replay "
+                "(the unfinished episode did not reach the saved observation); cannot resume it exactly"
+            )
+        self._obs, self._ep_return = obs, ret
+        self._ep_actions = [np.asarray(a) for a in actions.numpy()]
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# -- wiring -----------------------------------------------------------------------------
+@dataclass
+class OnlineSetup:
+    """Everything one online run needs, built from (algorithm, env, seed, options)."""
+
+    algo: str
+    env_id: str
+    seed: int
+    config: Any
+    agent: OnlineAgent
+    collector: Collector
+    buffer: Buffer
+
+
+def build(
+    algo: str,
+    env_id: str,
+    *,
+    seed: int = 0,
+    preset: str = "paper",
+    device: str | torch.device = "cpu",
+    env_kwargs: Mapping[str, Any] | None = None,
+    buffer_size: int | None = None,
+    buffer_seed: int | None = None,
+    env: gym.Env | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> OnlineSetup:
+    """Config (name defaults, preset, overrides), env, agent, collector and buffer for a run."""
+    module = algorithm_module(algo, kind="online")
+    config = make_config(algo, preset, **dict(overrides or {}))
+    collector = Collector(
+        env_id,
+        seed=seed,
+        random_steps=config.start_steps,
+        env_kwargs=env_kwargs,
+        mask_prob=getattr(config, "mask_prob", 0.5),
+        env=env,
+    )
+    check_algorithm_spaces(algo, collector.spaces, env_id)
+    agent = module.make(config, collector.spaces, seed=seed, device=device)
+    capacity = int(buffer_size if buffer_size is not None else config.buffer_size)
+    buffer = collector.make_buffer(agent, capacity, device=device, seed=buffer_seed)
+    collector.check_agent(agent, buffer)
+    return OnlineSetup(algo, env_id, int(seed), config, agent, collector, buffer)
+
+
+@dataclass(frozen=True, kw_only=True)
+class OnlineRunConfig:
+    """Everything ``offshift online`` needs. Step counts are environment steps."""
+
+    algo: str
+    """td3, ensemble-td3, bootstrapped-td3, rrs, dqn or rnd."""
+    env_id: str
+    steps: int
+    """Environment steps (a multiple of the algorithm's train_frequency)."""
+    seed: int = 0
+    preset: str = "paper"
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    """Algorithm Config fields set on top of the preset (shifts, reward_shift, shift, ...)."""
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the *training* env; evaluation always uses the default env."""
+    eval_every: int = 5000
+    eval_episodes: int = 10
+    checkpoint_every: int = 5000
+    log_every: int = 1000
+    device: str = "cpu"
+    buffer_size: int | None = None
+    """Replay capacity; None = the algorithm's."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise ConfigError(f"steps must be an integer >= 1, got {self.steps!r}")
+        if self.buffer_size is not None and self.buffer_size < 1:
+            raise ConfigError(f"buffer_size must be >= 1, got {self.buffer_size}")
+
+
+def trainer_config(run: OnlineRunConfig, algo_config: Any) -> TrainerConfig:
+    """The Trainer's settings for an online run: one trainer step = ``train_frequency`` env steps."""
+    f = int(algo_config.train_frequency)
+    if run.steps % f:
+        raise ConfigError(f"steps ({run.steps}) must be a multiple of the algorithm's train_frequency ({f})")
+
+    def to_trainer(n: int) -> int:
+        return 0 if n == 0 else max(1, n // f)
+
+    return TrainerConfig(
+        steps=run.steps // f,
+        batch_size=int(algo_config.batch_size),
+        seed=run.seed,
+        eval_every=to_trainer(run.eval_every),
+        eval_episodes=run.eval_episodes,
+        checkpoint_every=to_trainer(run.checkpoint_every),
+        log_every=max(1, run.log_every // f),
+        device=run.device,
+        env_steps_per_step=f,
+        update_after=math.ceil(int(algo_config.start_steps) / f),  # sfujim/TD3: train once t >= start_timesteps
+        updates_per_step=1,
+    )
+
+
+def _record_shift(algo: str, shifts: Sequence[float]) -> float | None:
+    """The run's single shift where there is one (td3, dqn, rnd); None for multi-critic variants."""
+    return float(shifts[0]) if algo in ("td3", "dqn", "rnd") else None
+
+
+def train_online(
+    run: OnlineRunConfig,
+    out_dir: str | os.PathLike[str],
+    *,
+    resume: bool = False,
+    progress: bool | None = None,
+    command: str | None = None,
+    on_step: Callable[[int], None] | None = None,
+    env: gym.Env | None = None,
+) -> list[Any]:
+    """Build the run, train it on the shared Trainer and return its :class:`RunRecord` (one policy)."""
+    from offshift.evaluate import EvalSpec, reference_scores
+    from offshift.records import RunRecord, config_hash
+    from offshift.train import BUFFER_SEED_STREAM, Trainer, derive_seed, resolve_device
+
+    device = resolve_device(run.device)
+    setup = build(
+        run.algo,
+        run.env_id,
+        seed=run.seed,
+        preset=run.preset,
+        device=device,
+        env_kwargs=run.env_kwargs,
+        buffer_size=run.buffer_size,
+        buffer_seed=derive_seed(run.seed, BUFFER_SEED_STREAM),
+        env=env,
+        overrides=run.overrides,
+    )
+    tcfg = trainer_config(run, setup.config)
+    algo_dict = dataclasses.asdict(setup.config)
+    shifts = tuple(float(b) for b in setup.agent.reward_shifts)
+    base = {
+        "kind": "online",
+        "algorithm": run.algo,
+        "algo_config": algo_dict,
+        "trainer": {k: v for k, v in tcfg.numbers_dict().items() if k != "device"},
+        "env_id": run.env_id,
+        "env_kwargs": dict(run.env_kwargs),
+        "buffer_size": run.buffer_size,
+    }
+    key = config_hash({**base, "device": str(device)})
+    record = RunRecord(
+        run_key=config_hash(base),
+        group_key=key,
+        algorithm=run.algo,
+        kind="online",
+        env_id=run.env_id,
+        preset=run.preset,
+        algo_config=algo_dict,
+        shift=_record_shift(run.algo, shifts),
+        shifts=shifts,
+        gamma=float(setup.config.gamma),
+        seed=run.seed,
+        policy_index=0,
+        num_policies=1,
+        members=setup.agent.members,
+        command=command,
+        extra={
+            "env_kwargs": dict(run.env_kwargs),
+            "overrides": dict(run.overrides),
+            "env_steps": run.steps,
+            "start_steps": int(setup.config.start_steps),
+            "train_frequency": int(setup.config.train_frequency),
+        },
+    )
+    trainer = Trainer(
+        setup.agent,
+        setup.buffer,
+        tcfg,
+        eval_spec=EvalSpec(env=run.env_id, references=reference_scores(run.env_id)),
+        records=[record],
+        out_dir=out_dir,
+        checkpoint_key=key,
+        collector=setup.collector,
+        progress=progress,
+        on_step=on_step,
+    )
+    try:
+        return trainer.run(resume=resume)
+    finally:
+        setup.collector.close()

@@ -1,0 +1,229 @@
+"""DQN and DQN+RND: configs, targets, the bonus, gradient hygiene, sweeps, determinism."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+
+from offshift.algos import dqn
+from offshift.algos.registry import Spaces, make_config
+from offshift.buffer import Batch
+from offshift.errors import ConfigError
+
+SPACES = Spaces(obs_shape=(4,), discrete=True, action_dim=3)
+SMALL_RND = dict(rnd_hidden=(32, 32, 32), rnd_out=16)
+
+
+def agent(name="dqn", seed=0, **kw):
+    extra = SMALL_RND if name == "rnd" else {}
+    return dqn.make(make_config(name, **{**extra, **kw}), SPACES, seed=seed)
+
+
+def batch(M=1, B=32, seed=0, terminal=0.25):
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        observations=torch.randn(B, 4, generator=g),
+        actions=torch.randint(0, 3, (B,), generator=g),
+        rewards=torch.randn(B, M, generator=g),
+        next_observations=torch.randn(B, 4, generator=g),
+        terminations=(torch.rand(B, generator=g) < terminal).float(),
+    )
+
+
+def test_defaults():
+    c = dqn.Config()
+    assert c.hidden == (64, 64) and c.lr == 1e-3  # paper appendix C
+    assert c.rnd_hidden == (512, 512, 512) and c.rnd_out == 512 and c.rnd_lr == 1e-4
+    assert make_config("rnd").rnd and not make_config("dqn").rnd
+    assert make_config("rnd", shift=-1.5).reward_shifts == (-1.5,)
+    a = agent()
+    assert len(a.q.layers) == 3  # 3 fully connected layers
+
+
+def test_epsilon_schedules():
+    c = dqn.Config()
+    assert c.epsilon(0) == pytest.approx(0.9)
+    assert c.epsilon(200) == pytest.approx(0.05 + 0.85 / math.e)
+    assert c.epsilon(10**6) == pytest.approx(0.05)
+    cl = make_config("dqn", preset="cleanrl")
+    assert cl.epsilon(0) == 1.0 and cl.epsilon(125_000) == pytest.approx(0.525) and cl.epsilon(10**6) == 0.05
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(shift=-0.5, shifts=(0.0, 1.0)), "either shift"),
+        (dict(shifts=()), "shifts"),
+        (dict(shift=float("nan")), "shift"),
+        (dict(loss="l1"), "loss"),
+        (dict(eps_schedule="cosine"), "eps_schedule"),
+        (dict(rnd_input="both"), "rnd_input"),
+        (dict(target_tau=0.0), "target_tau"),
+        (dict(hidden=(0,)), "hidden"),
+        (dict(eps_start=1.5), "eps_start"),
+    ],
+)
+def test_bad_configs(kw, match):
+    with pytest.raises(ConfigError, match=match):
+        dqn.Config(**kw)
+
+
+def test_make_rejects_continuous_spaces():
+    cont = Spaces(obs_shape=(3,), discrete=False, action_dim=2, action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    with pytest.raises(ConfigError, match="discrete"):
+        dqn.make(dqn.Config(), cont)
+    with pytest.raises(ConfigError, match="members"):
+        dqn.make(dqn.Config(), SPACES, members=2)
+
+
+def test_td_target_terminal_and_bootstrap():
+    a = agent()
+    b = batch(terminal=0.0)
+    with torch.no_grad():
+        q_next = a.q_target(b.next_observations[None]).max(-1).values[0]
+    torch.testing.assert_close(a.td_target(b)[0], b.rewards[:, 0] + 0.98 * q_next)
+    t = Batch(b.observations, b.actions, b.rewards, b.next_observations, torch.ones(32))
+    torch.testing.assert_close(a.td_target(t)[0], b.rewards[:, 0])
+
+
+def test_rnd_bonus_enters_the_target_at_sample_time():
+    a = agent("rnd")
+    b = batch()
+    bonus = a.bonus(b.next_observations)  # the current predictor's error, per row
+    assert bonus.shape == (32,) and (bonus >= 0).all() and (bonus <= 1.0).all()
+    expected_y = a.td_target(b, bonus)
+    torch.testing.assert_close(expected_y - a.td_target(b), bonus[None].expand(1, 32))
+    m = a.update(b)
+    torch.testing.assert_close(m["target"], expected_y.mean(-1))
+    torch.testing.assert_close(m["bonus"], bonus.mean())
+    # the bonus of the same transitions falls as the predictor learns them: recomputed, not stored
+    for _ in range(100):
+        a.update(b)
+    assert a.bonus(b.next_observations).mean() < 0.7 * bonus.mean()
+
+
+def test_rnd_input_current_state():
+    a = agent("rnd", rnd_input="current")
+    b = batch()
+    bonus = a.bonus(b.observations)
+    m = a.update(b)
+    torch.testing.assert_close(m["bonus"], bonus.mean())
+
+
+def test_rnd_bonus_is_clipped():
+    a = agent("rnd", rnd_bonus_clip=1e-6)
+    b = batch()
+    assert a.rnd_error(b.next_observations).min() > 1e-6
+    assert (a.bonus(b.next_observations) == 1e-6).all()
+
+
+def test_rnd_softmax_option():
+    a = agent("rnd", rnd_softmax=True)
+    m = a.update(batch())
+    assert all(torch.isfinite(v).all() for v in m.values())
+    b = agent("rnd")
+    assert a.bonus(batch().next_observations).mean() < b.bonus(batch().next_observations).mean()
+
+
+def test_predictor_gradients_are_cleared_every_step():
+    a = agent("rnd")
+    a.update(batch(seed=0))
+    state = copy.deepcopy(a.state_dict())
+    a.update(batch(seed=1))
+    accumulated = [p.grad.clone() for p in a.rnd_predictor.parameters()]
+    fresh = agent("rnd", seed=5)
+    fresh.load_state_dict(state)
+    err = fresh.rnd_error(batch(seed=1).next_observations).mean()
+    grads = torch.autograd.grad(err, list(fresh.rnd_predictor.parameters()))
+    for g_step, g_fresh in zip(accumulated, grads):
+        torch.testing.assert_close(g_step, g_fresh)  # only this step's gradient, nothing carried over
+
+
+@pytest.mark.parametrize("name", ["dqn", "rnd"])
+def test_one_update_changes_every_trained_parameter(name):
+    a = agent(name)
+    nets = {"q": a.q} | ({"pred": a.rnd_predictor} if name == "rnd" else {})
+    before = {f"{k}.{n}": p.detach().clone() for k, net in nets.items() for n, p in net.named_parameters()}
+    fixed = [p.detach().clone() for p in a.rnd_target.parameters()] if name == "rnd" else []
+    target_before = [p.detach().clone() for p in a.q_target.parameters()]
+    a.update(batch())
+    for k, net in nets.items():
+        for n, p in net.named_parameters():
+            assert (p.detach() != before[f"{k}.{n}"]).any(), f"{k}.{n} unchanged"
+    for p0, p in zip(target_before, a.q_target.parameters()):
+        assert (p0 != p).any()  # Polyak 0.05 after every update
+    for p0, p in zip(fixed, a.rnd_target.parameters() if name == "rnd" else []):
+        assert torch.equal(p0, p)  # the random target network never trains
+
+
+def test_hard_target_update_period():
+    a = agent("dqn", target_tau=1.0, target_update_period=3)
+    for i in range(2):
+        a.update(batch(seed=i))
+    assert not all(torch.equal(p, q) for p, q in zip(a.q.parameters(), a.q_target.parameters()))
+    a.update(batch(seed=2))
+    assert all(torch.equal(p, q) for p, q in zip(a.q.parameters(), a.q_target.parameters()))
+
+
+def test_sweep_member_reproduces_the_single_run():
+    shifts = (-1.0, 0.0, 0.5)
+    sweep = agent("dqn", shifts=shifts, seed=2)
+    singles = [agent("dqn", shift=b, seed=2) for b in shifts]
+    for i in range(5):
+        raw = batch(seed=i)
+        cols = raw.rewards + torch.tensor(shifts)[None]  # column m = r + b_m, as the collector writes
+        sweep.update(Batch(raw.observations, raw.actions, cols, raw.next_observations, raw.terminations))
+        for m, s in enumerate(singles):
+            s.update(Batch(raw.observations, raw.actions, cols[:, m : m + 1], raw.next_observations, raw.terminations))
+    obs = torch.randn(6, 4)
+    q_sweep = sweep.q(obs.expand(3, -1, -1))
+    for m, s in enumerate(singles):
+        torch.testing.assert_close(q_sweep[m], s.q(obs[None])[0], rtol=1e-5, atol=1e-6)
+
+
+def test_act_and_explore():
+    a = agent()
+    obs = torch.randn(1, 10, 4)
+    greedy = a.act(obs)
+    assert greedy.shape == (1, 10) and greedy.dtype == torch.int64
+    assert torch.equal(greedy, a.q(obs).argmax(-1))
+    a.epsilon = 0.0
+    assert torch.equal(a.act(obs, explore=True), greedy)
+    e = a.explore(obs[0, 0], step=10**6)  # epsilon -> 0.05
+    assert e.shape == () and 0 <= int(e) < 3 and a.epsilon == pytest.approx(0.05)
+    a.epsilon = 1.0
+    draws = torch.stack([a.act(obs, explore=True) for _ in range(50)])
+    assert set(draws.unique().tolist()) == {0, 1, 2}
+
+
+@pytest.mark.parametrize("name", ["dqn", "rnd"])
+def test_same_seed_same_numbers(name):
+    a, b = agent(name, seed=1), agent(name, seed=1)
+    for i in range(4):
+        ma, mb = a.update(batch(seed=i)), b.update(batch(seed=i))
+        for k in ma:
+            assert torch.equal(ma[k], mb[k])
+    obs = torch.randn(4)
+    assert torch.equal(a.explore(obs, step=3), b.explore(obs, step=3))
+    c = agent(name, seed=2)
+    assert not torch.equal(c.q.layers[0].weight, a.q.layers[0].weight)
+
+
+def test_state_dict_round_trip():
+    a = agent("rnd", seed=1)
+    a.update(batch(seed=0))
+    b = agent("rnd", seed=7)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    ma, mb = a.update(batch(seed=1)), b.update(batch(seed=1))
+    for k in ma:
+        assert torch.equal(ma[k], mb[k])
+
+
+def test_init_offsets():
+    a, b = agent(seed=0), dqn.make(dqn.Config(), SPACES, seed=0, init_offsets=torch.tensor([-4.0]))
+    obs = torch.randn(1, 5, 4)
+    torch.testing.assert_close(b.q(obs) - a.q(obs), torch.full((1, 5, 3), -4.0))
+    torch.testing.assert_close(b.q_target(obs), b.q(obs))

@@ -1,0 +1,296 @@
+"""Online collection and runs: reward columns, terminations vs truncations, masks, the switch
+rule in the loop, short runs of every algorithm on the Trainer, determinism, exact resume,
+bad input (CLI included)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from offshift.cli import main as cli_main
+from offshift.errors import CheckpointError, ConfigError, DatasetError
+from offshift.online import OnlineRunConfig, build, train_online
+from offshift.relabel import shifted_rewards
+from offshift.train import list_checkpoints
+
+TINY_TD3 = {"hidden": (16, 16), "start_steps": 20, "batch_size": 16}
+TINY_DQN = {"hidden": (16, 16), "batch_size": 16, "rnd_hidden": (16, 16, 16), "rnd_out": 8}
+
+
+class Recorder(gym.Wrapper):
+    """Keeps every (reward, next observation, terminated, truncated) the env returns."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.steps = []
+        self.resets = []
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        self.resets.append(np.asarray(obs, dtype=np.float32))
+        return obs, info
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.steps.append((float(out[1]), np.asarray(out[0], dtype=np.float32), bool(out[2]), bool(out[3])))
+        return out
+
+
+def _setup(algo, env_id, seed=0, wrap=None, env_kwargs=None, **kw):
+    from offshift.envs import make_env
+
+    base = TINY_DQN if algo in ("dqn", "rnd") else TINY_TD3
+    env = make_env(env_id, env_kwargs=env_kwargs)
+    if wrap is not None:
+        env = wrap(env)
+    return build(algo, env_id, seed=seed, buffer_size=2000, env=env, overrides={**base, **kw})
+
+
+def _interleave(setup, steps):
+    """Collect one env step, then update once warm-up is over (the Trainer's online schedule)."""
+    s = setup
+    out = []
+    for _ in range(steps):
+        out += s.collector.collect(s.agent, s.buffer, 1)
+        if s.collector.steps > s.config.start_steps:
+            s.agent.update(s.buffer.sample(s.config.batch_size))
+    return out
+
+
+# -- what enters the buffer ---------------------------------------------------------------
+def test_reward_columns_are_the_relabel_of_the_raw_reward():
+    s = _setup("rrs", "Hopper-v5", wrap=Recorder, start_steps=1000)
+    s.collector.collect(s.agent, s.buffer, 120)
+    rec = s.collector.env
+    raw = np.array([r for r, *_ in rec.steps])
+    term = np.array([d for _, _, d, _ in rec.steps])
+    cols = s.buffer.rewards[:120].numpy()
+    assert cols.shape == (120, 3)
+    for k, b in enumerate((-0.5, 0.0, 0.5)):
+        np.testing.assert_array_equal(cols[:, k], shifted_rewards(raw, term, shift=b).astype(np.float32))
+
+
+def test_truncation_bootstraps_termination_does_not():
+    # MountainCar cut at 5 steps: every episode end is a truncation
+    s = _setup("dqn", "MountainCar-v0", wrap=Recorder, env_kwargs={"max_episode_steps": 5})
+    episodes = s.collector.collect(s.agent, s.buffer, 12)
+    rec = s.collector.env
+    assert [e.length for e in episodes] == [5, 5]
+    assert s.buffer.terminations[:12].sum() == 0  # truncations are not terminal
+    np.testing.assert_array_equal(s.buffer.next_observations[4].numpy(), rec.steps[4][1])  # the true final obs
+    np.testing.assert_array_equal(s.buffer.observations[5].numpy(), rec.resets[1])  # next episode starts fresh
+    assert not np.array_equal(s.buffer.next_observations[4].numpy(), s.buffer.observations[5].numpy())
+    b = s.buffer.gather(torch.tensor([4]))
+    y = s.agent.td_target(b)
+    assert (y - b.rewards.T).abs().item() > 0  # the truncated step bootstraps through s'
+
+    # Hopper under random actions falls: those ends are terminations
+    h = _setup("td3", "Hopper-v5", wrap=Recorder, start_steps=10_000)
+    eps = h.collector.collect(h.agent, h.buffer, 200)
+    ends = np.cumsum([e.length for e in eps]) - 1
+    term = h.buffer.terminations[:200].numpy()
+    flags = np.array([d for _, _, d, _ in h.collector.env.steps])
+    np.testing.assert_array_equal(term, flags.astype(np.float32))
+    assert term.sum() >= 1 and set(np.flatnonzero(term)) <= set(ends)
+    i = int(np.flatnonzero(term)[0])
+    b = h.buffer.gather(torch.tensor([i]))
+    torch.testing.assert_close(h.agent.td_target(b), b.rewards.T)  # y = r: no bootstrap at a termination
+
+
+def test_bootstrap_masks_are_bernoulli_half():
+    s = _setup("bootstrapped-td3", "Hopper-v5")
+    s.collector.collect(s.agent, s.buffer, 400)
+    m = s.buffer.masks[:400]
+    assert m.shape == (400, 3) and set(m.unique().tolist()) <= {0.0, 1.0}
+    assert abs(m.mean().item() - 0.5) < 0.05
+
+
+def test_random_warmup_then_policy_actions():
+    from offshift.algos.base import OnlineAgent
+    from offshift.train import Collector as CollectorProtocol
+
+    s = _setup("td3", "Hopper-v5", start_steps=30)
+    assert isinstance(s.collector, CollectorProtocol) and isinstance(s.agent, OnlineAgent)
+    s.collector.collect(s.agent, s.buffer, 60)
+    a = s.buffer.actions[:60]
+    assert (a.abs() <= 1).all()
+    # after warm-up, actions are the actor's plus 0.1-std noise: close to the deterministic action
+    det = s.agent.act(s.buffer.observations[30:60][None])[0]
+    assert (a[30:60] - det).abs().max() < 0.6
+    assert (a[:30] - s.agent.act(s.buffer.observations[:30][None])[0]).abs().max() > 0.6
+
+
+def test_switch_rule_in_the_loop():
+    s = _setup("rrs", "Hopper-v5", switch_every=40, start_steps=10_000)
+    calls = []
+    original = s.agent.end_episode
+
+    def spy(*, step):
+        before = (s.agent.driver, s.agent.last_switch)
+        original(step=step)
+        calls.append((step, before, s.agent.last_switch))
+
+    s.agent.end_episode = spy
+    s.collector.collect(s.agent, s.buffer, 400)
+    assert calls
+    for step, (_, last), new_last in calls:
+        assert new_last == (step if step - last >= 40 else last)
+    assert sum(1 for step, (_, last), new in calls if new == step) >= 3
+
+
+def test_nonfinite_reward_from_a_wrapper():
+    s = _setup("dqn", "MountainCar-v0", wrap=lambda e: gym.wrappers.TransformReward(e, lambda r: float("nan")))
+    with pytest.raises(DatasetError, match="non-finite reward"):
+        s.collector.collect(s.agent, s.buffer, 3)
+
+
+@pytest.mark.parametrize(
+    "algo,env_id,kw,match",
+    [
+        ("td3", "NoSuchEnv-v0", {}, "unknown environment id"),
+        ("td3", "MountainCar-v0", {}, "continuous"),
+        ("rrs", "MiniGrid-Empty-Random-6x6-v0", {}, "continuous"),
+        ("dqn", "Hopper-v5", {}, "discrete"),
+        ("rnd", "Hopper-v5", {}, "discrete"),
+        ("rrs", "Hopper-v5", {"num_critics": 0}, "num_critics"),
+        ("ensemble-td3", "Hopper-v5", {"num_critics": 0}, "num_critics"),
+        ("rrs", "Hopper-v5", {"num_critics": 3, "shifts": (0.0, 1.0)}, "shifts has 2 values"),
+        ("dqn", "MountainCar-v0", {"shifts": (0.0, -0.5)}, "one policy"),
+    ],
+)
+def test_bad_input(algo, env_id, kw, match):
+    with pytest.raises(ConfigError, match=match):
+        build(algo, env_id, buffer_size=10, overrides=kw)
+
+
+# -- runs on the Trainer --------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "algo,env_id,kw",
+    [
+        ("td3", "Hopper-v5", {"reward_shift": -1.0}),
+        ("ensemble-td3", "Hopper-v5", {}),
+        ("bootstrapped-td3", "Hopper-v5", {}),
+        ("rrs", "Hopper-v5", {}),
+        ("dqn", "MountainCar-v0", {"shift": -0.5}),
+        ("rnd", "MiniGrid-Empty-Random-6x6-v0", {"shift": -1.0}),
+    ],
+)
+def test_short_run_of_each_algorithm(tmp_path, algo, env_id, kw):
+    base = TINY_DQN if algo in ("dqn", "rnd") else TINY_TD3
+    env_kwargs = {"max_episode_steps": 50} if env_id == "MountainCar-v0" else {}  # training episodes end within the run
+    run = OnlineRunConfig(
+        algo=algo, env_id=env_id, steps=150, seed=0, overrides={**base, **kw}, env_kwargs=env_kwargs,
+        eval_every=150, eval_episodes=1, log_every=50, buffer_size=500,
+    )
+    (rec,) = train_online(run, tmp_path, progress=False)
+    assert rec.status == "completed" and rec.kind == "online" and rec.env_steps == 150
+    assert rec.final is not None and math.isfinite(rec.final.mean_return)
+    assert len(rec.train_episodes) >= 1
+    if env_kwargs:  # the training env was cut at 50 steps; evaluation runs the default task (200)
+        assert {e.length for e in rec.train_episodes} == {50} and rec.final.lengths == (200,)
+    expected_shifts = {"td3": (-1.0,), "rrs": (-0.5, 0.0, 0.5), "dqn": (-0.5,), "rnd": (-1.0,)}.get(algo, (0.0, 0.0, 0.0))
+    assert rec.shifts == expected_shifts
+    assert rec.shift == (expected_shifts[0] if algo in ("td3", "dqn", "rnd") else None)
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    trained = [r for r in rows if r.get("updates") and int(r["updates"]) > 0]
+    assert trained
+    for r in trained:
+        for k, v in r.items():
+            if v and k not in ("step",):
+                assert math.isfinite(float(v)), (k, v)
+    assert (tmp_path / "records").is_dir()
+
+
+def test_same_seed_same_numbers(tmp_path):
+    def one(seed, name):
+        run = OnlineRunConfig(algo="rrs", env_id="Hopper-v5", steps=80, seed=seed, overrides=TINY_TD3,
+                              eval_every=80, eval_episodes=1, log_every=40, buffer_size=200)
+        (rec,) = train_online(run, tmp_path / name, progress=False)
+        return rec.numbers()
+
+    a, b, c = one(0, "a"), one(0, "b"), one(1, "c")
+    assert a == b
+    assert a["train_episodes"] != c["train_episodes"] or a["final"] != c["final"]
+
+    s1, s2 = _setup("rnd", "MountainCar-v0", seed=4), _setup("rnd", "MountainCar-v0", seed=4)
+    _interleave(s1, 60), _interleave(s2, 60)
+    for name in ("observations", "actions", "rewards", "terminations"):
+        assert torch.equal(getattr(s1.buffer, name)[:60], getattr(s2.buffer, name)[:60])
+    for p, q in zip(s1.agent.rnd_predictor.parameters(), s2.agent.rnd_predictor.parameters()):
+        assert torch.equal(p, q)
+
+
+def test_resume_mid_episode_is_exact(tmp_path):
+    def config():
+        return OnlineRunConfig(algo="td3", env_id="Hopper-v5", steps=120, seed=2, overrides=TINY_TD3,
+                               eval_every=120, eval_episodes=1, checkpoint_every=50, log_every=10, buffer_size=300)
+
+    (whole,) = train_online(config(), tmp_path / "whole", progress=False)
+
+    def stop(step):
+        if step == 57:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train_online(config(), tmp_path / "cut", progress=False, on_step=stop)
+    (step, path), *_ = list_checkpoints(tmp_path / "cut")
+    assert step == 50
+    state = torch.load(path, weights_only=True)
+    assert state["collector"]["episode_actions"] is not None  # the checkpoint fell inside an episode
+    (resumed,) = train_online(config(), tmp_path / "cut", progress=False, resume=True)
+    assert resumed.numbers() == whole.numbers()
+
+
+def test_collector_refuses_a_replay_that_does_not_match():
+    s = _setup("td3", "Hopper-v5", start_steps=1000)
+    s.collector.collect(s.agent, s.buffer, 7)
+    state = s.collector.state_dict()
+    assert state["episode_actions"].shape == (7, 3)
+    t = _setup("td3", "Hopper-v5", start_steps=1000)
+    t.collector.load_state_dict(state)
+    np.testing.assert_array_equal(t.collector._obs, s.collector._obs)
+    state["observation"] = state["observation"] + 1.0
+    with pytest.raises(CheckpointError, match="not deterministic"):
+        t.collector.load_state_dict(state)
+
+
+# -- CLI ------------------------------------------------------------------------------------
+def test_cli_online_run_and_errors(tmp_path, capsys):
+    rc = cli_main([
+        "online", "--algo", "dqn", "--env", "MiniGrid-FourRooms-7x7-v0", "--steps", "60", "--shift", "-0.5",
+        "--set", "hidden=[16,16]", "--eval-every", "0", "--eval-episodes", "1", "--buffer-size", "100",
+        "--no-progress", "--out", str(tmp_path / "run"),
+    ])
+    assert rc == 0
+    assert "completed" in capsys.readouterr().out
+    for argv, match in [
+        (["--algo", "td3", "--env", "MountainCar-v0"], "continuous"),
+        (["--algo", "dqn", "--env", "Hopper-v5"], "discrete"),
+        (["--algo", "rrs", "--env", "Hopper-v5", "--num-critics", "0"], "num_critics"),
+        (["--algo", "rrs", "--env", "Hopper-v5", "--num-critics", "3", "--shifts=0,1"], "shifts has 2 values"),
+        (["--algo", "dqn", "--env", "MountainCar-v0", "--shifts=0,1"], "--shifts applies to rrs"),
+        (["--algo", "rrs", "--env", "Hopper-v5", "--reward-shift", "1"], "--reward-shift applies to td3"),
+        (["--algo", "dqn", "--env", "NoSuchEnv-v0"], "unknown environment id"),
+    ]:
+        rc = cli_main(["online", *argv, "--steps", "10", "--out", str(tmp_path / "x")])
+        err = capsys.readouterr().err
+        assert rc == 2 and match in err and err.count("\n") == 1, (argv, err)
+
+
+def test_trainer_schedule_follows_the_algorithm():
+    from offshift.algos.registry import make_config
+    from offshift.online import trainer_config
+
+    td = trainer_config(OnlineRunConfig(algo="td3", env_id="Hopper-v5", steps=1000), make_config("td3"))
+    assert (td.steps, td.env_steps_per_step, td.update_after, td.batch_size) == (1000, 1, 25_000, 256)
+    cl = make_config("dqn", preset="cleanrl")  # one update per 10 env steps, learning starts at 10k
+    t = trainer_config(OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=50_000, eval_every=5000), cl)
+    assert (t.steps, t.env_steps_per_step, t.update_after, t.batch_size, t.eval_every) == (5000, 10, 1000, 128, 500)
+    with pytest.raises(ConfigError, match="multiple of"):
+        trainer_config(OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=1005), cl)
