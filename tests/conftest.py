@@ -14,3 +14,13 @@ def minari_root(tmp_path_factory, monkeypatch):
     root = tmp_path_factory.mktemp("minari_root")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
     return root
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip ``@pytest.mark.slow`` tests unless the ``-m`` expression names them (pyproject's promise)."""
+    if "slow" in (config.getoption("-m") or ""):
+        return
+    skip = pytest.mark.skip(reason="slow: run with -m slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

@@ -198,7 +198,8 @@ class Transitions:
             h.update(name.encode())
             h.update(str(arr.dtype.str).encode())
             h.update(str(arr.shape).encode())
-            h.update(arr.tobytes() if arr.dtype != object else repr(arr.tolist()).encode())
+            # the array's own buffer (no copy); same bytes as arr.tobytes()
+            h.update(arr.reshape(-1).view(np.uint8) if arr.dtype != object else repr(arr.tolist()).encode())
         return "sha256:" + h.hexdigest()
 
     def summary(self) -> dict[str, Any]:

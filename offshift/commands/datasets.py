@@ -1,0 +1,159 @@
+"""``offshift datasets list | info | build``: what is local, what a dataset holds, make one from a card."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "datasets",
+        help="list local datasets and cards, show a dataset, build one from a card",
+        description="Local Minari datasets and the dataset cards in datasets/: list them, inspect one, build one.",
+    )
+    sub = p.add_subparsers(dest="datasets_command", metavar="ACTION")
+    sub.required = True
+
+    pl = sub.add_parser("list", help="local Minari datasets and dataset cards (built or not)",
+                        description="List the Minari datasets in the local root (MINARI_DATASETS_PATH) and every "
+                        "dataset card in datasets/, with whether it is built or shipped.")
+    pl.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    pl.set_defaults(func=run_list)
+
+    pi = sub.add_parser("info", help="size, episodes, returns, reward range, provenance of one dataset",
+                        description="Show a dataset: a .hdf5 path, a Minari id or folder, or a card name.")
+    pi.add_argument("target", metavar="ID_OR_PATH")
+    pi.add_argument("--json", action="store_true", help="print the summary as JSON")
+    pi.add_argument("--allow-nonfinite", action="store_true", help="accept NaN/inf rewards")
+    pi.set_defaults(func=run_info)
+
+    pb = sub.add_parser("build", help="generate a card's dataset into the local Minari root",
+                        description="Generate the dataset a card describes (deterministic, seeded), verify its "
+                        "checksum against the card, and write it into the local Minari root.")
+    pb.add_argument("name", metavar="NAME", help="card name (datasets/NAME.toml)")
+    pb.add_argument("--force", action="store_true", help="rebuild even if the dataset exists")
+    pb.add_argument("--d4rl", metavar="PATH", default=None,
+                    help="also write the data as a (gzip-compressed) D4RL .hdf5 file, e.g. a shipped file")
+    pb.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pb.set_defaults(func=run_build)
+
+
+def run_list(args: argparse.Namespace) -> int:
+    import warnings
+
+    import minari
+
+    from offshift.data.cards import datasets_dir, list_cards
+    from offshift.data.minari_io import minari_root
+
+    root = minari_root()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # misconfigured folders are skipped by Minari with a warning
+        local = minari.list_local_datasets()
+    cards = list_cards()
+    card_rows = []
+    for c in cards:
+        built = (root / c.dataset_id / "data").is_dir()
+        shipped = c.shipped_path is not None and c.shipped_path.is_file()
+        card_rows.append({"name": c.name, "dataset_id": c.dataset_id, "env_id": c.env_id, "policy": c.policy,
+                          "transitions": c.transitions, "built": built, "shipped": str(c.shipped) if shipped else None})
+    if args.json:
+        out = {
+            "minari_root": str(root),
+            "local": [{"dataset_id": k, "episodes": v.get("total_episodes"), "steps": v.get("total_steps"),
+                       "size_mb": v.get("dataset_size"), "format": v.get("data_format")} for k, v in local.items()],
+            "cards": card_rows,
+        }
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"Local Minari datasets ({root}):")
+    if not local:
+        print("  (none)")
+    rows = [[k, str(v.get("data_format", "?")), _count(v.get("total_episodes")), _count(v.get("total_steps")),
+             f"{v.get('dataset_size', 0)} MB"] for k, v in local.items()]
+    _table(["id", "format", "episodes", "steps", "size"], rows)
+    print(f"\nDataset cards ({datasets_dir()}):")
+    if not card_rows:
+        print("  (none)")
+    _table(["card", "dataset id", "env", "policy", "transitions", "status"],
+           [[r["name"], r["dataset_id"], r["env_id"], r["policy"], _count(r["transitions"]),
+             "built" if r["built"] else f"shipped: {r['shipped']}" if r["shipped"] else "not built"]
+            for r in card_rows])
+    return 0
+
+
+def _count(n: Any) -> str:
+    if n is None:
+        return "?"
+    n = int(n)
+    return f"{n / 1e6:.3g}M" if n >= 1_000_000 else f"{n / 1e3:.3g}k" if n >= 10_000 else str(n)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> None:
+    if not rows:
+        return
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
+    for line in [header, *rows]:
+        print("  " + "  ".join(str(x).ljust(w) for x, w in zip(line, widths)).rstrip())
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from offshift.data import io
+
+    data = io.load(args.target, allow_nonfinite=args.allow_nonfinite)
+    s = data.summary()
+    if args.json:
+        print(json.dumps(s, indent=2, default=str))
+        return 0
+    lines = [
+        f"dataset     {s['dataset_id'] or '-'}",
+        f"source      {s['source']}",
+        f"env         {s['env_id'] or '-'}",
+        f"size        {s['transitions']} transitions, {s['episodes']} episodes; "
+        f"obs {tuple(s['observation_shape'])} {data.observations.dtype}, act {tuple(s['action_shape'])} {data.actions.dtype}",
+        f"ends        {s['terminations']} terminations, {s['truncations']} truncations",
+        f"ep. length  {_stat(s['episode_length'])}",
+        f"ep. return  {_stat(s['episode_return'])}",
+        f"rewards     [{_g(s['reward_min'])}, {_g(s['reward_max'])}] ({data.rewards.dtype})",
+        f"reference   min {_g(s['ref_min_score'])}, max {_g(s['ref_max_score'])}"
+        + (f" ({s['ref_source']})" if s["ref_source"] else ""),
+        f"checksum    {s['checksum']}",
+    ]
+    if data.extras:
+        lines.append(f"extras      {', '.join(sorted(data.extras))}")
+    if s["provenance"]:
+        lines.append("provenance")
+        for i, step in enumerate(s["provenance"]):
+            desc = ", ".join(f"{k}={v}" for k, v in step.items() if k != "op")
+            lines.append(f"  {i + 1}. {step.get('op', '?')}: {desc}")
+    print("\n".join(lines))
+    return 0
+
+
+def _g(x: Any) -> str:
+    return "-" if x is None else f"{x:.6g}"
+
+
+def _stat(st: Any) -> str:
+    if not st:
+        return "-"
+    return f"mean {st['mean']:.6g}, std {st['std']:.4g}, min {st['min']:.6g}, max {st['max']:.6g}"
+
+
+def run_build(args: argparse.Namespace) -> int:
+    from offshift.data.cards import get_card
+    from offshift.data.generate import build
+
+    card = get_card(args.name)
+    path, data = build(card, force=args.force, progress=not args.no_progress and sys.stderr.isatty(),
+                       d4rl_path=args.d4rl)
+    print(f"built {card.dataset_id} at {path}: {len(data)} transitions, {data.num_episodes} episodes, "
+          f"checksum {data.checksum()}")
+    if card.checksum is None:
+        print(f"note: card {card.path} has no checksum; add: checksum = \"{data.checksum()}\"")
+    if args.d4rl:
+        print(f"wrote D4RL copy {args.d4rl}")
+    return 0
