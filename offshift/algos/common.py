@@ -1,0 +1,270 @@
+"""Pieces BCQ and CQL share (and the online TD3 family can reuse).
+
+* twin critics as one :class:`~offshift.nets.VectorizedMLP` with ``2*M`` members, laid out
+  ``[Q1 of members 0..M-1, Q2 of members 0..M-1]`` so that ``q.view(2, M, rows)`` splits
+  the twins without a copy;
+* a tanh-squashed Gaussian actor with the rlkit/SAC log-std bounds and a numerically
+  stable log-density;
+* :func:`mlp_forward`, a functional forward that can use detached parameters (the actor's
+  loss needs dQ/da, not dQ/dtheta: skipping the critic's weight gradients is free speed)
+  and a slice of the member axis (BCQ's actor uses Q1 only);
+* generators, optimizers, init offsets, state-dict helpers.
+
+Member axis and common random numbers: every member is built from generators seeded alike
+(``member_generators(..., shared=True)``), and all noise an update needs is drawn once with
+shape ``[B, ...]`` from the agent's own generator and broadcast over members. Member m of a
+sweep therefore performs the same computation as the single run with the same seed.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Iterable, Sequence, TypeVar
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from offshift.algos.registry import Spaces
+from offshift.buffer import Batch
+from offshift.errors import ConfigError
+from offshift.nets import VectorizedMLP, member_generators
+
+# Streams separate the independent uses of one run seed (see member_generators).
+STREAM_ACTOR = 1
+STREAM_CRITIC_1 = 2
+STREAM_CRITIC_2 = 3
+STREAM_VAE = 4
+STREAM_UPDATE = 101  # the agent's noise during update
+STREAM_ACT = 102  # the agent's noise in act(): evaluation never perturbs training
+
+# rlkit TanhGaussianPolicy (aviralkumar2907/CQL d4rl/rlkit/torch/sac/policies.py)
+LOG_STD_MIN = -5.0
+LOG_STD_MAX = 2.0
+MEAN_MIN = -9.0  # used by rlkit only in log_prob of dataset actions (the BC warm-up)
+MEAN_MAX = 9.0
+ATANH_EPS = 1e-6  # rlkit's atanh clamps 1 +- x at 1e-6
+
+F_ = TypeVar("F_", bound=Callable[..., Any])
+
+
+# -- validation ---------------------------------------------------------------------------
+def check_positive(name: str, value: float, *, allow_zero: bool = False) -> None:
+    ok = value >= 0 if allow_zero else value > 0
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
+        raise ConfigError(f"{name} must be a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+
+
+def check_unit(name: str, value: float, *, closed: bool = False) -> None:
+    ok = 0.0 <= value <= 1.0 if closed else 0.0 < value < 1.0
+    if not (isinstance(value, (int, float)) and ok):
+        raise ConfigError(f"{name} must be in {'[0, 1]' if closed else '(0, 1)'}, got {value!r}")
+
+
+def check_hidden(name: str, hidden: Sequence[int]) -> None:
+    if not isinstance(hidden, tuple) or not hidden or not all(isinstance(h, int) and h > 0 for h in hidden):
+        raise ConfigError(f"{name} must be a non-empty tuple of positive ints, got {hidden!r}")
+
+
+def check_int(name: str, value: int, *, minimum: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ConfigError(f"{name} must be an int >= {minimum}, got {value!r}")
+
+
+def check_make_args(algo: str, spaces: Spaces, members: int, init_offsets: torch.Tensor | None) -> None:
+    if spaces.discrete:
+        raise ConfigError(f"{algo} needs a continuous (Box) action space; this dataset's actions are discrete")
+    if spaces.action_high is None or spaces.action_low is None:
+        raise ConfigError(f"{algo} needs the action bounds (Spaces.action_low/action_high)")
+    if any(abs(lo + hi) > 1e-6 for lo, hi in zip(spaces.action_low, spaces.action_high)):
+        raise ConfigError(f"{algo} assumes symmetric action bounds [-k, k], got {spaces.action_low}..{spaces.action_high}")
+    check_int("members", members, minimum=1)
+    if init_offsets is not None and tuple(torch.as_tensor(init_offsets).shape) != (members,):
+        raise ConfigError(f"init_offsets must have shape [members]=[{members}], got {tuple(init_offsets.shape)}")
+
+
+# -- randomness ---------------------------------------------------------------------------
+def seeded_generator(seed: int, stream: int, device: torch.device) -> torch.Generator:
+    """A generator on ``device`` for one use of the run seed (same formula as member_generators)."""
+    g = torch.Generator(device=device)
+    g.manual_seed(int(seed) * 1_000_003 + stream * 7_919)
+    return g
+
+
+def randn(shape: Sequence[int], g: torch.Generator, like: torch.Tensor) -> torch.Tensor:
+    return torch.randn(tuple(shape), generator=g, device=like.device, dtype=like.dtype)
+
+
+def uniform(shape: Sequence[int], low: float, high: float, g: torch.Generator, like: torch.Tensor) -> torch.Tensor:
+    u = torch.rand(tuple(shape), generator=g, device=like.device, dtype=like.dtype)
+    return u * (high - low) + low
+
+
+# -- networks -----------------------------------------------------------------------------
+def make_mlp(
+    in_dim: int, hidden: Sequence[int], out_dim: int, members: int, *, seed: int, stream: int
+) -> VectorizedMLP:
+    """``members`` identical MLPs (shared seeding): member m equals the single run's network."""
+    return VectorizedMLP(in_dim, hidden, out_dim, members, member_generators(seed, members, shared=True, stream=stream))
+
+
+def make_twin_critic(in_dim: int, hidden: Sequence[int], members: int, *, seed: int) -> VectorizedMLP:
+    """Q1 and Q2 of every member as one MLP with ``2*members`` members (Q1s first)."""
+    gens = member_generators(seed, members, shared=True, stream=STREAM_CRITIC_1)
+    gens += member_generators(seed, members, shared=True, stream=STREAM_CRITIC_2)
+    return VectorizedMLP(in_dim, hidden, 1, 2 * members, gens)
+
+
+def mlp_forward(
+    mlp: VectorizedMLP, x: torch.Tensor, *, detach_params: bool = False, members: slice | None = None
+) -> torch.Tensor:
+    """``mlp(x)``, optionally with detached parameters and/or a slice of the member axis.
+
+    Detached parameters let a loss take gradients w.r.t. the *input* only (the actor's
+    dQ/da) without autograd computing every critic weight gradient that would be thrown away.
+    """
+    n = len(mlp.layers)
+    relu = isinstance(mlp.activation, nn.ReLU)
+    for i, layer in enumerate(mlp.layers):
+        w, b = layer.weight, layer.bias
+        if members is not None:
+            w, b = w[members], b[members]
+        if detach_params:
+            w, b = w.detach(), b.detach()
+        x = torch.baddbmm(b, x, w)
+        if i < n - 1:
+            # In place: baddbmm's backward does not need its output, and a fresh [M, R, h]
+            # buffer per activation costs more than the ReLU itself on CPU.
+            x = torch.relu_(x) if relu else mlp.activation(x)
+    return x
+
+
+def twin_input(obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """``obs [M or 1, R, O]`` and ``actions [M, R, A]`` -> critic input ``[2M, R, O+A]``."""
+    m = actions.shape[0]
+    x = torch.cat([obs.expand(m, -1, -1), actions], dim=-1)  # [M, R, O+A]
+    return torch.cat([x, x], dim=0)  # [2M, R, O+A]: Q1 and Q2 see the same rows
+
+
+def twin_q(critic: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, **kw: Any) -> torch.Tensor:
+    """``[2, M, R]``: both critics of every member at the same (state, action) rows, one forward."""
+    m, r = actions.shape[0], actions.shape[1]
+    return mlp_forward(critic, twin_input(obs, actions), **kw).view(2, m, r)
+
+
+# On CPU a [2M, rows, hidden] activation far larger than the caches makes every elementwise
+# pass (ReLU, its backward, bias copies) memory-bound; evaluating the rows in slices of about
+# this many bytes per activation is measurably faster (the results are the same rows).
+CPU_SLICE_BYTES = 8 << 20
+
+
+def num_slices(rows: int, bytes_per_row: int, device: torch.device) -> int:
+    """How many slices to cut ``rows`` into on CPU (always 1 on accelerators)."""
+    if device.type != "cpu":
+        return 1
+    return max(1, min(rows, math.ceil(rows * bytes_per_row / CPU_SLICE_BYTES)))
+
+
+def add_init_offsets(critic: VectorizedMLP, init_offsets: torch.Tensor | None) -> None:
+    """Add ``init_offsets[m]`` to the output bias of both critics of member m."""
+    if init_offsets is None:
+        return
+    off = torch.as_tensor(init_offsets, dtype=torch.float64).reshape(-1)
+    critic.add_output_bias(torch.cat([off, off]).to(critic.layers[-1].bias.dtype))
+
+
+class TanhGaussianActor(nn.Module):
+    """``obs [M, B, O] -> (mean, log_std) [M, B, A]``; actions ``max_action * tanh(u)``, u ~ N(mean, std).
+
+    rlkit's TanhGaussianPolicy has a shared trunk with a mean head and a log-std head;
+    one output layer of width ``2A`` is the same function class (it differs only in how the
+    last layer's initial weights are drawn). log_std is clamped to [-5, 2] as in rlkit.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], members: int, *, seed: int, max_action: float):
+        super().__init__()
+        self.net = make_mlp(obs_dim, hidden, 2 * act_dim, members, seed=seed, stream=STREAM_ACTOR)
+        self.act_dim = act_dim
+        self.max_action = float(max_action)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = mlp_forward(self.net, obs)
+        mean, log_std = out.split(self.act_dim, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+
+def log_one_minus_tanh_sq(u: torch.Tensor) -> torch.Tensor:
+    """``log(1 - tanh(u)^2)`` computed stably (rlkit uses ``log(1 - tanh^2 + 1e-6)``)."""
+    return 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+
+
+def tanh_gaussian_sample(
+    mean: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor, max_action: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reparameterised sample ``a = max*tanh(mean + std*eps)`` and ``log pi(a)`` summed over A.
+
+    ``mean, log_std`` broadcast against ``eps`` (e.g. ``[M, B, 1, A]`` with ``[B, K, A]``);
+    the log-density of the Gaussian at ``mean + std*eps`` is ``-eps^2/2 - log_std - log(2pi)/2``
+    in value and in gradient.
+    """
+    u = mean + log_std.exp() * eps
+    log_prob = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    log_prob = log_prob - log_one_minus_tanh_sq(u) - math.log(max_action)
+    return max_action * torch.tanh(u), log_prob.sum(-1)
+
+
+def tanh_gaussian_log_prob(
+    mean: torch.Tensor, log_std: torch.Tensor, actions: torch.Tensor, max_action: float
+) -> torch.Tensor:
+    """``log pi(actions)`` for given (dataset) actions, as rlkit's ``log_prob`` (atanh clamp, mean clamp)."""
+    x = (actions / max_action).clamp(-1.0 + ATANH_EPS, 1.0 - ATANH_EPS)
+    u = torch.atanh(x)
+    mean = mean.clamp(MEAN_MIN, MEAN_MAX)
+    z = (u - mean) * torch.exp(-log_std)
+    log_prob = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    log_prob = log_prob - log_one_minus_tanh_sq(u) - math.log(max_action)
+    return log_prob.sum(-1)
+
+
+# -- optimisation -------------------------------------------------------------------------
+def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
+    """Adam over stacked member weights: elementwise, so it equals one Adam per member.
+
+    Fused where the build supports it (CPU and CUDA in torch >= 2.4), else foreach.
+    No gradient-norm clipping anywhere: a global norm would couple the members.
+    """
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+def batch_tensors(batch: Batch, dtype: torch.dtype, device: torch.device, members: int) -> tuple[torch.Tensor, ...]:
+    """``(obs [B,O], actions [B,A], rewards [M,B], next_obs [B,O], not_done [B])`` in the agent's dtype."""
+    rewards = batch.rewards
+    if rewards.dim() != 2 or rewards.shape[1] != members:
+        raise ValueError(f"Batch.rewards must be [B, members]=[B, {members}], got {tuple(rewards.shape)}")
+
+    def cast(t: torch.Tensor) -> torch.Tensor:
+        return t.to(device=device, dtype=dtype, non_blocking=True)
+
+    b = batch.observations.shape[0]
+    obs = cast(batch.observations).reshape(b, -1)
+    next_obs = cast(batch.next_observations).reshape(b, -1)
+    return obs, cast(batch.actions), cast(rewards).T, next_obs, 1.0 - cast(batch.terminations)
+
+
+def maybe_compile(fn: F_, enabled: bool) -> F_:
+    """``torch.compile(fn)`` when enabled (tested against eager to float tolerance)."""
+    if not enabled:
+        return fn
+    return torch.compile(fn, dynamic=False)  # type: ignore[return-value]
+
+
+def generator_state(g: torch.Generator) -> torch.Tensor:
+    return g.get_state().clone()
+
+
+def set_generator_state(g: torch.Generator, state: torch.Tensor) -> None:
+    g.set_state(state.to("cpu", torch.uint8))

@@ -1,0 +1,407 @@
+"""CQL(H) on SAC (Kumar, Zhou, Tucker & Levine 2020), vectorized over a member axis.
+
+Defaults are the authors' released code, aviralkumar2907/CQL ``d4rl/``: the trainer
+``rlkit/torch/sac/cql.py``, the launcher ``examples/cql_mujoco_new.py`` and the MuJoCo
+command in the top-level README (``--policy_lr=1e-4 --lagrange_thresh=-1.0
+--min_q_weight=5.0 --min_q_version=3``). One update, in the authors' order:
+
+1. alpha:  ``L = -log_alpha * (log pi(a~|s) + target_entropy)`` (automatic entropy tuning).
+2. policy: ``L = alpha*log pi(a~|s) - min(Q1, Q2)(s, a~)``; for the first ``policy_eval_start``
+           updates behaviour cloning instead: ``L = alpha*log pi(a~|s) - log pi(a|s)``.
+3. critics: ``y = r + gamma*(1-d)*min(Q1', Q2')(s', a'~)`` (deterministic backup: no entropy
+           term) and, for each critic i,
+           ``L_i = (Q_i(s,a) - y)^2 + w * (T*logsumexp_j((Q_i(s, a_j) - log p(a_j))/T) - Q_i(s, a))``
+           over ``num_random`` actions of each of: uniform, pi(.|s) and pi(.|s'), each
+           importance-weighted by its density (min_q_version 3).
+           Lagrange version: the regulariser becomes ``alpha'*(w*gap - tau)`` and
+           ``log alpha'`` ascends ``-(alpha'*(w*gap_1 - tau) + alpha'*(w*gap_2 - tau))/2``.
+4. Polyak averaging of the critic targets.
+
+All losses are evaluated at the parameters the update started from (as in rlkit, where
+every loss is built before any network steps), except that the policy loss uses the alpha
+of step 1, as rlkit does.
+
+Speed without changing the algorithm: the policy is run once per state and its K samples
+are drawn from that one Gaussian (rlkit repeats the state K times through the network);
+both critics of every member score all ``1 + 3*num_random`` actions per state in one
+batched forward (on CPU cut into a few cache-sized slices of the states); the policy's
+dQ/da is taken through detached critic weights.
+
+Shift invariance (the ``--shift-via init`` test): in absorbing terminal mode ``Q -> Q + c``
+changes neither the TD errors, nor the logsumexp gap ``logsumexp(Q + c) - (Q + c)``, nor
+dQ/da; alpha sees only log pi. So the whole update -- the Lagrange multiplier and the
+entropy temperature included -- is invariant to a constant offset of the critics. (A reward
+*scale* k is not: the gap, the entropy trade-off and the threshold tau scale differently.)
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from offshift.algos import common as C
+from offshift.algos.registry import Spaces
+from offshift.buffer import Batch
+from offshift.nets import VectorizedMLP, soft_update
+
+
+@dataclass(frozen=True, kw_only=True)
+class Config:
+    """CQL(H) hyper-parameters (defaults: aviralkumar2907/CQL, MuJoCo setting)."""
+
+    actor_hidden: tuple[int, ...] = (256, 256, 256)
+    """Policy hidden sizes (cql_mujoco_new.py: TanhGaussianPolicy hidden_sizes=[M, M, M], M=256)."""
+    critic_hidden: tuple[int, ...] = (256, 256, 256)
+    """Each twin critic's hidden sizes (cql_mujoco_new.py: FlattenMlp hidden_sizes=[M, M, M])."""
+    actor_lr: float = 1e-4
+    """Policy Adam lr (README: --policy_lr=1e-4; launcher policy_lr=1E-4)."""
+    critic_lr: float = 3e-4
+    """Critic Adam lr (launcher: qf_lr=3E-4)."""
+    alpha_lr: float | None = None
+    """Entropy-temperature Adam lr; None = actor_lr (cql.py: alpha_optimizer lr=policy_lr)."""
+    alpha_prime_lr: float | None = None
+    """Lagrange-multiplier Adam lr; None = critic_lr (cql.py: alpha_prime_optimizer lr=qf_lr)."""
+    batch_size: int = 256
+    """Minibatch size the Trainer samples (launcher: batch_size=256)."""
+    gamma: float = 0.99
+    """Discount (launcher: discount=0.99)."""
+    tau: float = 5e-3
+    """Polyak rate of the critic targets (launcher: soft_target_tau=5e-3)."""
+    min_q_weight: float = 5.0
+    """Weight w of the CQL regulariser (README MuJoCo: --min_q_weight=5.0 without Lagrange)."""
+    num_random: int = 10
+    """Actions per state from each of uniform, pi(.|s), pi(.|s') (launcher: num_random=10)."""
+    temperature: float = 1.0
+    """Logsumexp temperature T (launcher: temp=1.0)."""
+    with_lagrange: bool = False
+    """Lagrange version with threshold (README MuJoCo: --lagrange_thresh=-1.0, i.e. off)."""
+    lagrange_thresh: float = 5.0
+    """Threshold tau of the Lagrange version (launcher --lagrange_thresh default 5.0); used only with_lagrange."""
+    policy_eval_start: int = 40_000
+    """Behaviour-cloning warm-up updates of the policy (launcher --policy_eval_start default 40000)."""
+    automatic_entropy_tuning: bool = True
+    """Learn alpha towards target_entropy (launcher: use_automatic_entropy_tuning=True); else alpha = 1."""
+    target_entropy: float | None = None
+    """None = -action_dim (cql.py: -np.prod(action_space.shape))."""
+    deterministic_backup: bool = True
+    """No entropy term in the TD target (launcher --deterministic_backup default True)."""
+    compile: bool = False
+    """Run the loss helpers through torch.compile (same results as eager to float tolerance)."""
+
+    def __post_init__(self) -> None:
+        C.check_hidden("actor_hidden", self.actor_hidden)
+        C.check_hidden("critic_hidden", self.critic_hidden)
+        for name in ("actor_lr", "critic_lr", "temperature"):
+            C.check_positive(name, getattr(self, name))
+        for name in ("alpha_lr", "alpha_prime_lr"):
+            if getattr(self, name) is not None:
+                C.check_positive(name, getattr(self, name))
+        C.check_positive("min_q_weight", self.min_q_weight, allow_zero=True)
+        C.check_int("batch_size", self.batch_size, minimum=1)
+        C.check_int("num_random", self.num_random, minimum=1)
+        C.check_int("policy_eval_start", self.policy_eval_start, minimum=0)
+        C.check_unit("gamma", self.gamma)
+        C.check_unit("tau", self.tau, closed=True)
+        if not math.isfinite(self.lagrange_thresh):
+            raise C.ConfigError(f"lagrange_thresh must be finite, got {self.lagrange_thresh}")
+        if self.target_entropy is not None and not math.isfinite(self.target_entropy):
+            raise C.ConfigError(f"target_entropy must be finite or None, got {self.target_entropy}")
+        for name in ("with_lagrange", "automatic_entropy_tuning", "deterministic_backup", "compile"):
+            if not isinstance(getattr(self, name), bool):
+                raise C.ConfigError(f"{name} must be a bool, got {getattr(self, name)!r}")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # Small: 2x64 policy and critics (about 1/25 of the paper's FLOPs per update) and a
+    # 2,000-update BC warm-up (the paper's 40,000 is 8% of a 500k-update run; 2,000 is
+    # 4-10% of the 20k-50k-update runs this preset is for); all else as in the paper.
+    "small": {"actor_hidden": (64, 64), "critic_hidden": (64, 64), "policy_eval_start": 2_000},
+}
+
+
+# -- pure loss helpers --------------------------------------------------------------------
+def policy_terms(
+    actor: C.TanhGaussianActor, critic: VectorizedMLP, obs: torch.Tensor, data_actions: torch.Tensor,
+    eps: torch.Tensor, *, bc: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The policy at ``obs [B,O]`` with noise ``eps [B, 1+K, A]``.
+
+    Returns ``(log_pi [M,B], value [M,B], samples [M,B,K,A], sample_log_pi [M,B,K], mean [M,B,A])``:
+    ``log_pi`` of the reparameterised action ``a~`` (with gradient), ``value`` = min(Q1,Q2)(s, a~)
+    through detached critic weights or, when ``bc``, log pi(dataset action | s); the K further
+    samples (no gradient) are the CQL "current policy" actions.
+    """
+    m = actor.net.members
+    mean, log_std = actor(obs.expand(m, -1, -1) if obs.dim() == 3 else obs[None].expand(m, -1, -1))  # [M, B, A]
+    a_new, log_pi = C.tanh_gaussian_sample(mean, log_std, eps[:, 0], actor.max_action)  # [M,B,A], [M,B]
+    if bc:
+        value = C.tanh_gaussian_log_prob(mean, log_std, data_actions, actor.max_action)  # [M, B]
+    else:
+        value = C.twin_q(critic, obs[None], a_new, detach_params=True).min(0).values  # [M, B]
+    with torch.no_grad():
+        samples, sample_log_pi = C.tanh_gaussian_sample(
+            mean.detach()[:, :, None], log_std.detach()[:, :, None], eps[:, 1:], actor.max_action
+        )  # [M, B, K, A], [M, B, K]
+    return log_pi, value, samples, sample_log_pi, mean
+
+
+@torch.no_grad()
+def next_policy_terms(
+    actor: C.TanhGaussianActor, critic_target: VectorizedMLP, next_obs: torch.Tensor, eps: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The policy at ``next_obs`` with noise ``eps [B, 1+K, A]`` (no gradient anywhere).
+
+    Returns ``(target_q [M,B], log_pi [M,B], samples [M,B,K,A], sample_log_pi [M,B,K])``:
+    ``target_q = min(Q1', Q2')(s', a')`` of the first sample; the K further samples are the
+    CQL "next policy" actions (scored at s, as in rlkit).
+    """
+    m = actor.net.members
+    mean, log_std = actor(next_obs[None].expand(m, -1, -1))  # [M, B, A]
+    a, log_pi = C.tanh_gaussian_sample(mean[:, :, None], log_std[:, :, None], eps, actor.max_action)
+    target_q = C.twin_q(critic_target, next_obs[None], a[:, :, 0]).min(0).values  # [M, B]
+    return target_q, log_pi[:, :, 0], a[:, :, 1:], log_pi[:, :, 1:]
+
+
+def critic_terms(
+    critic: VectorizedMLP, obs: torch.Tensor, data_actions: torch.Tensor, target: torch.Tensor,
+    random_actions: torch.Tensor, random_log_density: float, curr_actions: torch.Tensor, curr_log_pi: torch.Tensor,
+    next_actions: torch.Tensor, next_log_pi: torch.Tensor, *, temperature: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(td [2,M], gap [2,M], q_data [2,M,B])``, every critic at every action in one forward.
+
+    Rows per state: the dataset action, ``K`` uniform, ``K`` from pi(.|s), ``K`` from pi(.|s').
+    ``gap = T*logsumexp((Q - log density)/T) - Q(s, a_data)``, batch-averaged (CQL(H), min_q_version 3).
+    """
+    m, b, k, _ = curr_actions.shape
+    acts = torch.cat(
+        [
+            data_actions[None, :, None].expand(m, b, 1, -1),
+            random_actions[None].expand(m, b, k, -1),
+            curr_actions,
+            next_actions,
+        ],
+        dim=2,
+    )  # [M, B, 1+3K, A]
+    rows = acts.shape[2]
+    obs_rows = obs[:, None, :].expand(b, rows, obs.shape[-1])  # [B, 1+3K, O]
+    # One batched forward for every critic, member and action; on CPU over a few slices of
+    # the states so that each activation stays cache-sized (see C.num_slices).
+    width = max(layer.out_features for layer in critic.layers)
+    n = C.num_slices(b, 2 * m * rows * width * obs.element_size(), obs.device)
+    q = torch.cat(
+        [
+            C.twin_q(critic, o.reshape(1, -1, o.shape[-1]), a.reshape(m, -1, a.shape[-1])).view(2, m, -1, rows)
+            for o, a in zip(obs_rows.chunk(n, 0), acts.chunk(n, 1))
+        ],
+        dim=2,
+    )  # [2, M, B, 1+3K]
+    q_data = q[..., 0]  # [2, M, B]
+    log_density = torch.cat(
+        [
+            torch.full((m, b, k), random_log_density, dtype=q.dtype, device=q.device),
+            curr_log_pi,
+            next_log_pi,
+        ],
+        dim=2,
+    )  # [M, B, 3K]
+    lse = temperature * torch.logsumexp((q[..., 1:] - log_density[None]) / temperature, dim=-1)  # [2, M, B]
+    gap = (lse - q_data).mean(-1)  # [2, M]
+    td = (q_data - target[None]).pow(2).mean(-1)  # [2, M]
+    return td, gap, q_data
+
+
+# -- the agent ----------------------------------------------------------------------------
+class CQL:
+    """M independent CQL(H) agents in one vectorized model (see the module docstring)."""
+
+    def __init__(
+        self, config: Config, spaces: Spaces, *, members: int, seed: int, device: torch.device,
+        init_offsets: torch.Tensor | None, dtype: torch.dtype,
+    ) -> None:
+        cfg = self.config = config
+        self.members = self.num_policies = members
+        self.device, self.dtype = device, dtype
+        self.obs_dim, self.act_dim = spaces.obs_dim, spaces.action_dim
+        self.max_action = spaces.max_action
+        o, a = self.obs_dim, self.act_dim
+
+        self.actor = C.TanhGaussianActor(o, a, cfg.actor_hidden, members, seed=seed, max_action=self.max_action)
+        self.critic = C.make_twin_critic(o + a, cfg.critic_hidden, members, seed=seed)
+        self.actor.to(device=device, dtype=dtype)
+        self.critic.to(device=device, dtype=dtype)
+        C.add_init_offsets(self.critic, init_offsets)  # in the agent's dtype: no float32 rounding of -b/(1-gamma)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        # log alpha and log alpha' start at 0 (cql.py: ptu.zeros(1)), one per member.
+        self.log_alpha = torch.nn.Parameter(torch.zeros(members, device=device, dtype=dtype))
+        self.log_alpha_prime = torch.nn.Parameter(torch.zeros(members, device=device, dtype=dtype))
+        self.target_entropy = float(cfg.target_entropy if cfg.target_entropy is not None else -a)
+        # uniform actions on [-max, max]^A: log density -A*log(2*max) (cql.py: log(0.5**A) for max=1)
+        self.random_log_density = -a * math.log(2.0 * self.max_action)
+
+        self.actor_optimizer = C.adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_optimizer = C.adam(self.critic.parameters(), cfg.critic_lr)
+        self.alpha_optimizer = C.adam([self.log_alpha], cfg.alpha_lr or cfg.actor_lr)
+        self.alpha_prime_optimizer = C.adam([self.log_alpha_prime], cfg.alpha_prime_lr or cfg.critic_lr)
+
+        self.generator = C.seeded_generator(seed, C.STREAM_UPDATE, device)
+        self.act_generator = C.seeded_generator(seed, C.STREAM_ACT, device)
+        self.num_updates = 0
+
+        self._policy_terms = C.maybe_compile(policy_terms, cfg.compile)
+        self._next_policy_terms = C.maybe_compile(next_policy_terms, cfg.compile)
+        self._critic_terms = C.maybe_compile(critic_terms, cfg.compile)
+
+    # -- training -----------------------------------------------------------------------
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        cfg, m = self.config, self.members
+        obs, actions, rewards, next_obs, not_done = C.batch_tensors(batch, self.dtype, self.device, m)
+        b, k, g, a_dim = obs.shape[0], cfg.num_random, self.generator, self.act_dim
+        # All noise of this update, [B, ...], shared by every member (common random numbers).
+        eps_obs = C.randn((b, 1 + k, a_dim), g, obs)  # a~ for the policy loss, then K CQL samples at s
+        eps_next = C.randn((b, 1 + k, a_dim), g, obs)  # a' for the target, then K CQL samples at s'
+        random_actions = C.uniform((b, k, a_dim), -self.max_action, self.max_action, g, obs)
+        bc = self.num_updates < cfg.policy_eval_start  # rlkit counts from 1: one update's difference
+
+        log_pi, value, curr_actions, curr_log_pi, mean = self._policy_terms(
+            self.actor, self.critic, obs, actions, eps_obs, bc=bc
+        )
+
+        # 1. alpha (automatic entropy tuning)
+        if cfg.automatic_entropy_tuning:
+            alpha_loss = -(self.log_alpha * (log_pi.detach() + self.target_entropy).mean(-1))  # [M]
+            self.alpha_optimizer.zero_grad(set_to_none=True)
+            alpha_loss.sum().backward()
+            self.alpha_optimizer.step()
+            alpha = self.log_alpha.detach().exp()  # the alpha just updated, as in rlkit
+        else:
+            alpha_loss = torch.zeros(m, device=self.device, dtype=self.dtype)
+            alpha = torch.ones(m, device=self.device, dtype=self.dtype)
+
+        # 2. policy loss (its step follows rlkit: after every loss is built)
+        actor_loss = (alpha[:, None] * log_pi - value).mean(-1)  # [M]
+
+        # 3. critic losses
+        with torch.no_grad():
+            target_q, next_log_pi, next_actions, next_sample_log_pi = self._next_policy_terms(
+                self.actor, self.critic_target, next_obs, eps_next
+            )
+            if not cfg.deterministic_backup:
+                target_q = target_q - alpha[:, None] * next_log_pi
+            target = rewards + not_done * cfg.gamma * target_q  # [M, B]
+        td, gap, q_data = self._critic_terms(
+            self.critic, obs, actions, target, random_actions, self.random_log_density,
+            curr_actions, curr_log_pi, next_actions, next_sample_log_pi, temperature=cfg.temperature,
+        )
+        cql = cfg.min_q_weight * gap  # [2, M]
+        if cfg.with_lagrange:
+            alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)  # [M]
+            alpha_prime_loss = -0.5 * (alpha_prime * (cql.detach() - cfg.lagrange_thresh).sum(0))  # [M]
+            self.alpha_prime_optimizer.zero_grad(set_to_none=True)
+            alpha_prime_loss.sum().backward()
+            self.alpha_prime_optimizer.step()
+            cql = alpha_prime.detach() * (cql - cfg.lagrange_thresh)  # the pre-step alpha', as in rlkit
+        critic_loss = (td + cql).sum(0)  # [M]: L_1 + L_2 per member
+
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.sum().backward()  # members are independent: the sum's gradient is each member's own
+        self.actor_optimizer.step()
+
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.sum().backward()
+        self.critic_optimizer.step()
+
+        # 4. targets
+        soft_update(self.critic_target, self.critic, cfg.tau)
+        self.num_updates += 1
+
+        metrics = {
+            "critic_loss": critic_loss.detach() / 2,
+            "td_loss": td.detach().mean(0),
+            "cql_gap": gap.detach().mean(0),
+            "cql_loss": cql.detach().mean(0),
+            "actor_loss": actor_loss.detach(),
+            "q_mean": q_data.detach().mean((0, 2)),
+            "target_mean": target.mean(-1),
+            "log_pi": log_pi.detach().mean(-1),
+            "alpha": alpha,
+            "alpha_loss": alpha_loss.detach(),
+            "bc": torch.full((m,), float(bc), device=self.device, dtype=self.dtype),
+        }
+        if cfg.with_lagrange:
+            metrics["alpha_prime"] = alpha_prime.detach()
+        return metrics
+
+    # -- acting -------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, *, explore: bool = False) -> torch.Tensor:
+        """``[M, B, *obs] -> [M, B, A]``: ``max*tanh(mean)`` (rlkit MakeDeterministic), or a sample if ``explore``."""
+        m, b = observations.shape[0], observations.shape[1]
+        assert m == self.members, (observations.shape, self.members)
+        obs = observations.to(self.device, self.dtype).reshape(m, b, -1)
+        mean, log_std = self.actor(obs)
+        if not explore:
+            return self.max_action * torch.tanh(mean)
+        eps = C.randn((b, self.act_dim), self.act_generator, obs)
+        return C.tanh_gaussian_sample(mean, log_std, eps, self.max_action)[0]
+
+    @torch.no_grad()
+    def q_values(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``[2, M, B]``: both critics of every member at ``obs [M|1, B, O]``, ``actions [M, B, A]``."""
+        obs = observations.to(self.device, self.dtype)
+        return C.twin_q(self.critic, obs.reshape(obs.shape[0], obs.shape[1], -1), actions.to(self.device, self.dtype))
+
+    # -- checkpointing ------------------------------------------------------------------
+    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {
+            "actor": self.actor_optimizer, "critic": self.critic_optimizer,
+            "alpha": self.alpha_optimizer, "alpha_prime": self.alpha_prime_optimizer,
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "algo": "cql",
+            "members": self.members,
+            "config": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self.config).items()},
+            "modules": {
+                "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
+            },
+            "log_alpha": self.log_alpha.detach().clone(),
+            "log_alpha_prime": self.log_alpha_prime.detach().clone(),
+            "optimizers": {k: v.state_dict() for k, v in self._optimizers().items()},
+            "generator": C.generator_state(self.generator),
+            "act_generator": C.generator_state(self.act_generator),
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("algo") != "cql" or state.get("members") != self.members:
+            raise ValueError(f"state is for algo={state.get('algo')!r} members={state.get('members')}, "
+                             f"not cql members={self.members}")
+        self.actor.load_state_dict(state["modules"]["actor"])
+        self.critic.load_state_dict(state["modules"]["critic"])
+        self.critic_target.load_state_dict(state["modules"]["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+            self.log_alpha_prime.copy_(state["log_alpha_prime"])
+        for k, opt in self._optimizers().items():
+            opt.load_state_dict(state["optimizers"][k])
+        C.set_generator_state(self.generator, state["generator"])
+        C.set_generator_state(self.act_generator, state["act_generator"])
+        self.num_updates = int(state["num_updates"])
+
+
+def make(
+    config: Config, spaces: Spaces, *, members: int, seed: int, device: str | torch.device = "cpu",
+    init_offsets: torch.Tensor | None = None, dtype: torch.dtype = torch.float32,
+) -> CQL:
+    """Build ``members`` CQL agents; ``init_offsets [M]`` is added to every critic's output bias."""
+    C.check_make_args("cql", spaces, members, init_offsets)
+    return CQL(config, spaces, members=members, seed=seed, device=torch.device(device),
+               init_offsets=init_offsets, dtype=dtype)

@@ -1,0 +1,214 @@
+"""CQL(H): defaults, validation, the fast regulariser against a plain loop, one update, BC warm-up,
+Lagrange and entropy switches, determinism, resume, acting."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from offshift.algos import common as C
+from offshift.algos import cql
+from offshift.algos.base import Agent
+from offshift.algos.registry import Spaces
+from offshift.errors import ConfigError
+
+from offline_utils import SPACES, buffer_for, network_params, random_transitions, roundtrip, snapshot, tiny_config
+
+
+def test_defaults_are_the_authors():
+    # aviralkumar2907/CQL: README MuJoCo command, examples/cql_mujoco_new.py, rlkit/torch/sac/cql.py
+    c = cql.Config()
+    assert c.actor_hidden == c.critic_hidden == (256, 256, 256)
+    assert (c.actor_lr, c.critic_lr, c.batch_size, c.gamma, c.tau) == (1e-4, 3e-4, 256, 0.99, 5e-3)
+    assert (c.min_q_weight, c.num_random, c.temperature) == (5.0, 10, 1.0)
+    assert (c.with_lagrange, c.policy_eval_start, c.automatic_entropy_tuning, c.deterministic_backup) == (
+        False, 40_000, True, True)
+    agent = cql.make(c, SPACES, members=1, seed=0)
+    assert agent.target_entropy == -SPACES.action_dim
+    assert agent.random_log_density == pytest.approx(math.log(0.5**SPACES.action_dim))
+    assert agent.alpha_optimizer.param_groups[0]["lr"] == c.actor_lr  # rlkit: alpha lr = policy lr
+    assert agent.alpha_prime_optimizer.param_groups[0]["lr"] == c.critic_lr  # alpha' lr = qf lr
+
+
+@pytest.mark.parametrize("name", sorted(cql.PRESETS))
+def test_presets_build_and_update(name):
+    agent = cql.make(cql.Config(**cql.PRESETS[name]), SPACES, members=2, seed=0)
+    metrics = agent.update(buffer_for(random_transitions(200), [0.0, 1.0]).sample(8))
+    assert all(torch.isfinite(v).all() for v in metrics.values())
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("gamma", 0.0), ("tau", 2.0), ("min_q_weight", -1.0), ("num_random", 0), ("temperature", 0.0),
+     ("policy_eval_start", -1), ("critic_hidden", (256, -1)), ("alpha_lr", 0.0), ("lagrange_thresh", float("inf")),
+     ("with_lagrange", 1), ("target_entropy", float("nan"))],
+)
+def test_config_rejects_bad_values(field, value):
+    with pytest.raises(ConfigError, match=field):
+        cql.Config(**{field: value})
+
+
+def test_make_rejects_discrete_actions_and_asymmetric_bounds():
+    with pytest.raises(ConfigError, match="continuous"):
+        cql.make(tiny_config(cql), Spaces(obs_shape=(3,), discrete=True, action_dim=4), members=1, seed=0)
+    skew = Spaces(obs_shape=(3,), discrete=False, action_dim=1, action_low=(0.0,), action_high=(1.0,))
+    with pytest.raises(ConfigError, match="symmetric"):
+        cql.make(tiny_config(cql), skew, members=1, seed=0)
+
+
+def test_tanh_gaussian_density_matches_torch_distributions():
+    g = torch.Generator().manual_seed(0)
+    mean, log_std = torch.randn(2, 5, 3, generator=g), torch.randn(2, 5, 3, generator=g).clamp(-2, 1)
+    eps = torch.randn(5, 3, generator=g)
+    a, logp = C.tanh_gaussian_sample(mean, log_std, eps, 2.0)
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()),
+        [torch.distributions.TanhTransform(), torch.distributions.AffineTransform(0.0, 2.0)],
+    )
+    torch.testing.assert_close(logp, dist.log_prob(a).sum(-1), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(C.tanh_gaussian_log_prob(mean, log_std, a, 2.0), logp, rtol=1e-4, atol=1e-4)
+
+
+def test_regulariser_matches_a_plain_per_critic_loop():
+    """critic_terms (one forward over all 1+3K actions, both critics, all members) == rlkit's loop."""
+    M, B, K = 2, 5, 3
+    agent = cql.make(tiny_config(cql, num_random=K), SPACES, members=M, seed=0)
+    g = torch.Generator().manual_seed(1)
+    obs, act = torch.randn(B, 3, generator=g), torch.rand(B, 2, generator=g) * 2 - 1
+    target = torch.randn(M, B, generator=g)
+    rand = torch.rand(B, K, 2, generator=g) * 2 - 1
+    curr, nxt = torch.rand(M, B, K, 2, generator=g) * 2 - 1, torch.rand(M, B, K, 2, generator=g) * 2 - 1
+    curr_lp, next_lp = torch.randn(M, B, K, generator=g), torch.randn(M, B, K, generator=g)
+    td, gap, q_data = cql.critic_terms(agent.critic, obs, act, target, rand, agent.random_log_density, curr, curr_lp,
+                                       nxt, next_lp, temperature=0.7)
+    for i in range(2):
+        for m in range(M):
+            member = slice(i * M + m, i * M + m + 1)
+
+            def q(a):  # a [B, K, 2] -> Q_i of member m at (obs repeated K times, a): [B, K]
+                x = torch.cat([obs.repeat_interleave(a.shape[1], 0), a.reshape(-1, 2)], -1)[None]
+                return C.mlp_forward(agent.critic, x, members=member).view(B, -1)
+
+            q_pred = q(act[:, None])[:, 0]
+            cat = torch.cat([q(rand) - agent.random_log_density, q(nxt[m]) - next_lp[m], q(curr[m]) - curr_lp[m]], 1)
+            ref_gap = 0.7 * torch.logsumexp(cat / 0.7, 1).mean() - q_pred.mean()
+            torch.testing.assert_close(gap[i, m], ref_gap, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(td[i, m], ((q_pred - target[m]) ** 2).mean(), rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(q_data[i, m], q_pred, rtol=1e-5, atol=1e-5)
+
+
+def test_one_update_changes_every_parameter_and_metrics_are_finite():
+    agent = cql.make(tiny_config(cql, with_lagrange=True), SPACES, members=2, seed=0)
+    buf = buffer_for(random_transitions(), [0.0, 3.0])
+    before = network_params(agent)
+    metrics = agent.update(buf.sample(32))
+    after = network_params(agent)
+    assert len(before) == 3 * 2 * 3 + 2  # actor, critic, target x 3 layers x (w, b) + log alpha, log alpha'
+    unchanged = [k for k in before if torch.equal(before[k], after[k])]
+    assert not unchanged, f"parameters not updated: {unchanged}"
+    expected = {"critic_loss", "td_loss", "cql_gap", "cql_loss", "actor_loss", "q_mean", "target_mean", "log_pi",
+                "alpha", "alpha_loss", "bc", "alpha_prime"}
+    assert set(metrics) == expected
+    for k, v in metrics.items():
+        assert v.shape == (2,) and torch.isfinite(v).all() and not v.requires_grad, k
+
+
+def test_bc_warm_up_ignores_the_critic_then_follows_it():
+    """During policy_eval_start the policy clones the data: its update cannot depend on Q."""
+    cfg = tiny_config(cql, policy_eval_start=3)
+    buf_a, buf_b = (buffer_for(random_transitions(), [0.0], seed=4) for _ in range(2))
+    a, b = (cql.make(cfg, SPACES, members=1, seed=0) for _ in range(2))
+    with torch.no_grad():
+        for p in b.critic.parameters():
+            p.add_(0.5)  # a different critic
+    for step in range(5):
+        ma, mb = a.update(buf_a.sample(32)), b.update(buf_b.sample(32))
+        assert ma["bc"].item() == float(step < 3)
+        same = all(torch.equal(x, y) for x, y in zip(a.actor.parameters(), b.actor.parameters()))
+        assert same == (step < 3), step
+
+
+def test_switches_lagrange_and_entropy_tuning():
+    buf = buffer_for(random_transitions(), [0.0])
+    plain = cql.make(tiny_config(cql, automatic_entropy_tuning=False), SPACES, members=1, seed=0)
+    for _ in range(3):
+        metrics = plain.update(buf.sample(32))
+    assert "alpha_prime" not in metrics and metrics["alpha"].item() == 1.0
+    assert plain.log_alpha.item() == 0.0 and plain.log_alpha_prime.item() == 0.0
+    # Lagrange: gap above the threshold -> alpha' grows; far below -> alpha' shrinks
+    for thresh, sign in ((-100.0, 1.0), (100.0, -1.0)):
+        agent = cql.make(tiny_config(cql, with_lagrange=True, lagrange_thresh=thresh), SPACES, members=1, seed=0)
+        for _ in range(3):
+            agent.update(buf.sample(32))
+        assert sign * agent.log_alpha_prime.item() > 0
+
+
+def _run(agent, buf, n):
+    for _ in range(n):
+        agent.update(buf.sample(agent.config.batch_size))
+
+
+def test_same_seed_is_bitwise_deterministic():
+    data = random_transitions()
+    states = []
+    for seed in (5, 5, 6):
+        agent = cql.make(tiny_config(cql), SPACES, members=2, seed=seed)
+        _run(agent, buffer_for(data, [0.0, 1.0], seed=1), 20)
+        states.append(snapshot(agent))
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    assert not all(torch.equal(states[0][k], states[2][k]) for k in states[0])
+
+
+def test_resume_is_bit_exact():
+    data = random_transitions()
+    cfg = tiny_config(cql, with_lagrange=True, policy_eval_start=12)  # resume inside the BC warm-up
+    a = cql.make(cfg, SPACES, members=2, seed=0)
+    buf_a = buffer_for(data, [0.0, 1.0], seed=3)
+    _run(a, buf_a, 10)
+    state = roundtrip(a.state_dict())
+    b = cql.make(cfg, SPACES, members=2, seed=42)
+    b.load_state_dict(state)
+    buf_b = buffer_for(data, [0.0, 1.0], seed=0)
+    buf_b.load_state_dict(buf_a.state_dict(include_data=False))
+    _run(a, buf_a, 10)
+    _run(b, buf_b, 10)
+    sa, sb = snapshot(a), snapshot(b)
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    obs = torch.randn(2, 5, 3)
+    assert torch.equal(a.act(obs, explore=True), b.act(obs, explore=True))
+
+
+def test_act_is_tanh_of_the_mean_and_explore_samples():
+    agent = cql.make(tiny_config(cql), SPACES, members=2, seed=0)
+    assert isinstance(agent, Agent) and agent.num_policies == agent.members == 2
+    assert agent.critic.members == 4 and agent.actor.net.members == 2  # twin critics on the member axis
+    _run(agent, buffer_for(random_transitions(), [0.0, 1.0]), 3)
+    obs = torch.randn(2, 7, 3)
+    greedy = agent.act(obs)
+    mean, _ = agent.actor(obs)
+    torch.testing.assert_close(greedy, torch.tanh(mean))
+    assert torch.equal(agent.act(obs), greedy)
+    g_train = agent.generator.get_state()
+    sampled = agent.act(obs, explore=True)
+    assert sampled.shape == (2, 7, 2) and sampled.abs().max() <= 1.0 and not torch.equal(sampled, greedy)
+    assert torch.equal(agent.generator.get_state(), g_train)  # evaluation never touches the training noise
+
+
+def test_float64_agent():
+    agent = cql.make(tiny_config(cql), SPACES, members=1, seed=0, dtype=torch.float64)
+    metrics = agent.update(buffer_for(random_transitions(), [0.0]).sample(16))
+    assert metrics["critic_loss"].dtype == torch.float64
+
+
+@pytest.mark.slow
+def test_compiled_update_matches_eager():
+    data = random_transitions()
+    agents = [cql.make(tiny_config(cql, compile=flag, with_lagrange=True), SPACES, members=2, seed=0)
+              for flag in (False, True)]
+    for agent in agents:
+        _run(agent, buffer_for(data, [0.0, 1.0], seed=2), 5)
+    pa, pb = network_params(agents[0]), network_params(agents[1])
+    for k in pa:
+        torch.testing.assert_close(pa[k], pb[k], rtol=1e-4, atol=1e-5)
