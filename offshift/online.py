@@ -299,6 +299,8 @@ class OnlineRunConfig:
     eval_episodes: int = 10
     checkpoint_every: int = 5000
     log_every: int = 1000
+    keep_checkpoints: int = 2
+    """Most recent checkpoints kept (more to pick a behaviour policy from a training run)."""
     device: str = "cpu"
     buffer_size: int | None = None
     """Replay capacity; None = the algorithm's."""
@@ -327,6 +329,7 @@ def trainer_config(run: OnlineRunConfig, algo_config: Any) -> TrainerConfig:
         eval_episodes=run.eval_episodes,
         checkpoint_every=to_trainer(run.checkpoint_every),
         log_every=max(1, run.log_every // f),
+        keep_checkpoints=run.keep_checkpoints,
         device=run.device,
         env_steps_per_step=f,
         update_after=math.ceil(int(algo_config.start_steps) / f),  # sfujim/TD3: train once t >= start_timesteps

@@ -40,6 +40,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pb.add_argument("--no-progress", action="store_true", help="no progress bar")
     pb.set_defaults(func=run_build)
 
+    pe = sub.add_parser("export-policy", help="write a trained TD3-family actor as a behaviour-policy .npz",
+                        description="Read the actor of an `offshift online` checkpoint (td3, ensemble-td3, rrs; "
+                                    "bootstrapped-td3 with --head) and write it in the .npz behaviour-policy "
+                                    "format that dataset cards load without unpickling.")
+    pe.add_argument("checkpoint", help="a checkpoint file (OUT/checkpoints/step_*.pt)")
+    pe.add_argument("--out", required=True, help="destination .npz")
+    pe.add_argument("--head", type=int, default=0, help="actor member to export (default 0)")
+    pe.add_argument("--force", action="store_true", help="replace an existing --out")
+    pe.set_defaults(func=run_export_policy)
+
 
 def run_list(args: argparse.Namespace) -> int:
     import warnings
@@ -156,4 +166,13 @@ def run_build(args: argparse.Namespace) -> int:
         print(f"note: card {card.path} has no checksum; add: checksum = \"{data.checksum()}\"")
     if args.d4rl:
         print(f"wrote D4RL copy {args.d4rl}")
+    return 0
+
+
+def run_export_policy(args: argparse.Namespace) -> int:
+    from offshift.policies import export_actor
+
+    layers = export_actor(args.checkpoint, args.out, head=args.head, force=args.force)
+    print(f"wrote {args.out}: {len(layers)} layers " + " -> ".join(str(w.shape[0]) for w, _ in layers)
+          + f" -> {layers[-1][0].shape[1]}")
     return 0

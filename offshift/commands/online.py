@@ -48,6 +48,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--eval-every", type=int, default=5000, help="env steps between evaluations (0 = only at the end)")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=5000, help="env steps between checkpoints (0 = only at the end)")
+    p.add_argument("--keep-checkpoints", type=int, default=2, help="most recent checkpoints kept (default 2)")
     p.add_argument("--log-every", type=int, default=1000, help="env steps between log rows")
     p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -119,6 +120,7 @@ def build_run(args: argparse.Namespace) -> Any:
         eval_episodes=args.eval_episodes,
         checkpoint_every=args.checkpoint_every,
         log_every=args.log_every,
+        keep_checkpoints=args.keep_checkpoints,
         device=args.device,
         buffer_size=args.buffer_size,
     )

@@ -1,0 +1,214 @@
+"""``offshift train``: train BCQ or CQL offline on a (shifted) dataset, one record per shift.
+
+    offshift train --algo cql --dataset hopper-medium-10k --shifts=0,8 --preset small \\
+        --steps 20000 --seed 0 --out runs/cql-hopper
+
+Several shifts train side by side in one process (one vectorized model, the same
+minibatches), each writing its own run record under ``OUT/records/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shlex
+from typing import Any
+
+from offshift.errors import ConfigError
+
+DESCRIPTION = (
+    "Train an offline agent (BCQ, CQL) on a dataset with reward shift r' = k*r + b, evaluate it "
+    "in the real environment (raw returns) and write one run record per shift under OUT/records/."
+)
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("train", help="train BCQ/CQL offline on (shifted) data", description=DESCRIPTION)
+    p.add_argument("--algo", required=True, help="offline algorithm: bcq or cql")
+    p.add_argument("--dataset", required=True, metavar="ID_OR_PATH", help="dataset card name, Minari id, or .hdf5/.npz path")
+    p.add_argument("--shift", default=None, metavar="B", help="one reward shift b (default 0)")
+    p.add_argument(
+        "--shifts",
+        default=None,
+        metavar="LIST",
+        help="comma-separated shifts trained side by side, e.g. 0,1,8,20,50,-8",
+    )
+    p.add_argument("--scale", default="1", metavar="K", help="reward scale k in k*r + b (default 1)")
+    p.add_argument("--terminal-mode", default="plain", help="plain (the paper's shift) or absorbing (policy-invariant)")
+    p.add_argument("--gamma", default=None, help="discount for the absorbing relabel / init offset (default: the algorithm's)")
+    p.add_argument("--shift-via", default="relabel", help="relabel (rewards k*r+b) or init (Q offset -b/(1-gamma))")
+    p.add_argument("--preset", default="paper", help="paper (the authors' settings) or small (minutes on two cores)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override an algorithm Config field (repeatable)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: torch's, one per core); 1 is about as fast for the small "
+        "preset and much faster on a machine that is busy with other work",
+    )
+    p.add_argument("--steps", type=int, required=True, help="gradient updates")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=None, help="default: the algorithm's (BCQ 100, CQL 256)")
+    p.add_argument("--eval-every", type=int, default=5000, help="evaluate every N steps (and at the end); 0 = only at the end")
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=int, default=5000, help="0 = only at the end")
+    p.add_argument("--log-every", type=int, default=1000)
+    p.add_argument("--env", default=None, help="evaluation env id (default: the dataset's)")
+    p.add_argument("--max-episode-steps", type=int, default=None, help="evaluation episode limit (default: the env's)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, metavar="DIR")
+    accept_negative_lists(p)
+    p.set_defaults(func=run)
+
+
+def accept_negative_lists(parser: argparse.ArgumentParser) -> None:
+    """Let ``--shifts -8,0,8`` parse: argparse takes a value that starts with '-' for an option
+    unless it looks like a negative number, and its test for that (a private attribute, present
+    in every CPython 3.x argparse) knows no comma lists. Without the attribute, ``--shifts=-8,0``
+    still works."""
+    if hasattr(parser, "_negative_number_matcher"):
+        parser._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*(,[-+]?[\d.eE+-]*)+$")
+
+
+def _float(name: str, text: str | None) -> float | None:
+    if text is None:
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ConfigError(f"{name}: '{text}' is not a number") from None
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["critic_hidden=[64,64]", "tau=0.01"]`` -> values parsed as JSON (lists become tuples), else strings."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE")
+        key, text = item.split("=", 1)
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def build_run(args: argparse.Namespace) -> Any:
+    from offshift.train import OfflineRunConfig, TrainerConfig, build_algo_config, parse_shifts, resolve_device
+    from offshift.algos.registry import algorithm_module
+
+    module = algorithm_module(args.algo, kind="offline")  # unknown algorithm -> ConfigError
+    if args.shift is not None and args.shifts is not None:
+        raise ConfigError("give --shift B or --shifts LIST, not both")
+    if args.shifts is not None:
+        shifts = parse_shifts(args.shifts)
+    elif args.shift is not None:
+        shifts = (_float("--shift", args.shift),)
+    else:
+        shifts = (0.0,)
+    resolve_device(args.device)  # --device cuda without CUDA -> ConfigError before any loading
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    overrides = parse_overrides(args.set)
+    gamma = _float("--gamma", args.gamma)
+    algo_config, _ = build_algo_config(module, args.preset, overrides, gamma)
+    batch_size = args.batch_size if args.batch_size is not None else getattr(algo_config, "batch_size", 256)
+    trainer = TrainerConfig(
+        steps=args.steps,
+        batch_size=batch_size,
+        seed=args.seed,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        checkpoint_every=args.checkpoint_every,
+        log_every=args.log_every,
+        device=args.device,
+    )
+    return OfflineRunConfig(
+        algo=args.algo,
+        dataset=args.dataset,
+        trainer=trainer,
+        shifts=shifts,
+        scale=_float("--scale", args.scale),
+        terminal_mode=args.terminal_mode,
+        gamma=gamma,
+        shift_via=args.shift_via,
+        preset=args.preset,
+        overrides=overrides,
+        env_id=args.env,
+        max_episode_steps=args.max_episode_steps,
+    )
+
+
+def format_table(records: list[Any]) -> str:
+    """A small fixed-width table: dataset, algo, shift, seed, normalized score, raw return, status."""
+    from offshift.train import iter_records
+
+    rows = list(iter_records(records))
+    head = ("dataset", "algo", "shift", "mode", "seed", "score", "return", "status")
+    lines = [
+        (
+            str(r["dataset"]),
+            r["algorithm"],
+            "-" if r["shift"] is None else f"{r['shift']:+g}",
+            r["terminal_mode"],
+            str(r["seed"]),
+            "n/a" if r["normalized_score"] is None else f"{r['normalized_score']:.1f}",
+            "n/a" if r["return"] is None else f"{r['return']:.1f}",
+            r["status"],
+        )
+        for r in rows
+    ]
+    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
+    fmt = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
+    return "\n".join([fmt(head), fmt(tuple("-" * w for w in widths)), *map(fmt, lines)])
+
+
+def set_threads(threads: int | None) -> None:
+    """Set torch's intra-op CPU threads for this process (the CLI's choice, never on import)."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def canonical_command(args: argparse.Namespace) -> str:
+    """The command as parsed (every option spelled out), for the run record."""
+    parts = ["offshift", "train"]
+    for key, value in sorted(vars(args).items()):
+        if key in ("func", "command") or value is None or value is False or value == []:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            parts.append(flag)
+        elif isinstance(value, list):
+            parts += [f"{flag}={v}" for v in value]
+        else:
+            parts.append(f"{flag}={value}")
+    return shlex.join(parts)
+
+
+def run(args: argparse.Namespace) -> int:
+    from offshift.train import train_offline
+
+    run_config = build_run(args)
+    set_threads(args.threads)
+    command = canonical_command(args)
+    records = train_offline(
+        run_config,
+        args.out,
+        resume=args.resume,
+        progress=False if args.no_progress else None,
+        command=command,
+    )
+    print(format_table(records))
+    print(f"records: {args.out}/records/")
+    refs = records[0].references
+    if refs is None:
+        print("normalized score: n/a (no reference scores for this env or dataset)")
+    else:
+        print(f"normalized score references: {refs['source']}")
+    return 0

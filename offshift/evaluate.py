@@ -1,0 +1,336 @@
+"""Score policies in the real environment: one function for every algorithm.
+
+``evaluate`` runs ``episodes`` episodes of each of ``num_policies`` policies (a shift
+sweep's M members, or one policy) in a gymnasium vector env with batched inference, and
+returns every episode's **raw** environment return and length -- never a shifted reward,
+never an intrinsic bonus: the env's own reward is summed, so nothing an algorithm does to
+its training rewards can leak in.
+
+Normalized score (D4RL's convention)::
+
+    score = 100 * (R - ref_min) / (ref_max - ref_min)
+
+with the references taken from the dataset's metadata when it has them, else D4RL's
+published table for Hopper/Walker2d/HalfCheetah (:data:`D4RL_REFERENCES`), else none: the
+score is then ``None``, never a guess.
+
+Seeds: episode ``j`` of every policy is reset with ``episode_seeds(seed, episodes)[j]``
+(derived from the run seed and the episode index, recorded in the result), so all
+policies meet the same start states (a paired comparison), every evaluation of a run
+uses the same episodes, and any one episode can be replayed alone with
+``env.reset(seed=s)``.
+
+Autoreset: gymnasium 1.x vector envs default to next-step autoreset -- the step after an
+episode ends only resets that sub-env (reward 0, action ignored). We never let that
+happen to an episode we count: a sub-env whose episode ended is reset at once through
+``reset(seed=..., options={"reset_mask": ...})`` with the next episode's seed, or, when its
+policy has no episodes left, marked idle, and everything an idle sub-env does afterwards
+(its unseeded autoreset included) is ignored. Each episode is counted exactly once.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence, Union
+
+import numpy as np
+import torch
+
+from offshift.errors import ConfigError
+
+ActFn = Callable[[torch.Tensor], torch.Tensor]
+"""``[P, B, *obs] float32 -> [P, B, *act]`` (float for Box actions, integer for Discrete)."""
+
+EnvSource = Union[str, Callable[[], Any]]
+"""A gymnasium id, or a zero-argument factory returning a ready env (wrappers applied)."""
+
+# D4RL's reference returns (d4rl/infos.py, REF_MIN_SCORE / REF_MAX_SCORE, identical for
+# every <env>-<dataset>-v0/v1/v2 entry): min = a random policy, max = an expert (SAC).
+# Measured by D4RL on the gym MuJoCo v2/v3 tasks; the v4/v5 tasks share their reward
+# functions, which is why D4RL-style benchmarks apply them there, but the source string
+# says so.
+D4RL_REFERENCES: dict[str, tuple[float, float]] = {
+    "hopper": (-20.272305, 3234.3),
+    "walker2d": (1.629008, 4592.3),
+    "halfcheetah": (-280.178953, 12135.0),
+}
+_D4RL_ENV_NAMES = {"Hopper": "hopper", "Walker2d": "walker2d", "HalfCheetah": "halfcheetah"}
+
+EVAL_SEED_STREAM = 0x5EED_E7A1  # separates evaluation seeds from every other use of the run seed
+
+
+@dataclass(frozen=True, kw_only=True)
+class References:
+    """Reference returns for the normalized score and where they come from."""
+
+    min_score: float
+    """Return that scores 0 (a random policy)."""
+    max_score: float
+    """Return that scores 100 (an expert policy)."""
+    source: str
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.min_score) and math.isfinite(self.max_score)) or self.max_score == self.min_score:
+            raise ConfigError(f"reference scores must be finite and differ, got {self.min_score}, {self.max_score}")
+
+    def normalize(self, ret: float) -> float:
+        return 100.0 * (float(ret) - self.min_score) / (self.max_score - self.min_score)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"min_score": self.min_score, "max_score": self.max_score, "source": self.source}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "References":
+        return cls(min_score=float(d["min_score"]), max_score=float(d["max_score"]), source=str(d["source"]))
+
+
+def d4rl_references(env_id: str | None) -> References | None:
+    """D4RL's published references for ``Hopper-v*``, ``Walker2d-v*``, ``HalfCheetah-v*``."""
+    if not env_id:
+        return None
+    name = env_id.split("/")[-1].split("-v")[0]
+    key = _D4RL_ENV_NAMES.get(name)
+    if key is None:
+        return None
+    lo, hi = D4RL_REFERENCES[key]
+    return References(
+        min_score=lo,
+        max_score=hi,
+        source=f"D4RL published table (d4rl/infos.py REF_MIN_SCORE/REF_MAX_SCORE '{key}'; "
+        f"measured on gym MuJoCo v2, applied to {env_id})",
+    )
+
+
+def reference_scores(env_id: str | None, meta: Any = None) -> References | None:
+    """Dataset metadata first (``meta.ref_min_score``/``ref_max_score``), then D4RL's table, else None."""
+    if meta is not None and meta.ref_min_score is not None and meta.ref_max_score is not None:
+        where = meta.dataset_id or meta.source or "dataset"
+        src = meta.ref_source or f"dataset metadata of {where}"
+        return References(min_score=float(meta.ref_min_score), max_score=float(meta.ref_max_score), source=src)
+    return d4rl_references(env_id)
+
+
+def episode_seeds(seed: int, episodes: int) -> tuple[int, ...]:
+    """Reset seed of episode ``j`` = f(run seed, j): fixed, recorded, independent of batching."""
+    return tuple(
+        int(np.random.SeedSequence([EVAL_SEED_STREAM, int(seed), j]).generate_state(1, dtype=np.uint32)[0])
+        for j in range(episodes)
+    )
+
+
+def make_env(env: EnvSource, *, env_kwargs: Mapping[str, Any] | None = None, max_episode_steps: int | None = None) -> Any:
+    """One env from an id (:func:`offshift.envs.make_env`: MiniGrid ids get their MLP encoding,
+    unknown ids a :class:`ConfigError`) or from a zero-argument factory."""
+    import gymnasium as gym
+
+    if callable(env):
+        if env_kwargs:
+            raise ConfigError("env_kwargs apply to a gymnasium id, not to an env factory")
+        made = env()
+        if max_episode_steps is not None:
+            made = gym.wrappers.TimeLimit(made, max_episode_steps=max_episode_steps)
+        return made
+    from offshift.envs import make_env as make_by_id
+
+    kwargs = dict(env_kwargs or {})
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps  # replaces the spec's TimeLimit
+    return make_by_id(env, env_kwargs=kwargs)
+
+
+def env_name(env: EnvSource, made: Any = None) -> str:
+    if isinstance(env, str):
+        return env
+    spec = getattr(made, "spec", None)
+    return spec.id if spec is not None and spec.id else getattr(env, "__name__", repr(env))
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalResult:
+    """Per-policy, per-episode raw returns; ``returns[p][j]`` is policy p on the episode seeded ``seeds[j]``."""
+
+    env_id: str
+    returns: tuple[tuple[float, ...], ...]  # [P][E] raw environment returns
+    lengths: tuple[tuple[int, ...], ...]  # [P][E]
+    seeds: tuple[int, ...]  # [E]
+    references: References | None = None
+    wall_time_s: float = 0.0
+    env_steps: int = 0
+    """Sub-env steps taken, idle ones included (the cost of the evaluation)."""
+
+    @property
+    def num_policies(self) -> int:
+        return len(self.returns)
+
+    @property
+    def mean_returns(self) -> tuple[float, ...]:
+        return tuple(float(np.mean(r)) for r in self.returns)
+
+    @property
+    def std_returns(self) -> tuple[float, ...]:
+        return tuple(float(np.std(r)) for r in self.returns)
+
+    @property
+    def normalized_scores(self) -> tuple[float | None, ...]:
+        """``100·(mean R − ref_min)/(ref_max − ref_min)`` per policy; None without references."""
+        if self.references is None:
+            return tuple(None for _ in self.returns)
+        return tuple(self.references.normalize(m) for m in self.mean_returns)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalSpec:
+    """What the Trainer needs to call :func:`evaluate` every N steps."""
+
+    env: EnvSource
+    episodes: int = 10
+    seed: int = 0
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    max_episode_steps: int | None = None
+    references: References | None = None
+    max_envs: int = 64
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ConfigError(f"eval episodes must be >= 1, got {self.episodes}")
+        if self.max_envs < 1:
+            raise ConfigError(f"max_envs must be >= 1, got {self.max_envs}")
+
+    def run(self, act_fn: ActFn, *, num_policies: int, device: str | torch.device = "cpu") -> EvalResult:
+        return evaluate(
+            act_fn,
+            self.env,
+            num_policies=num_policies,
+            episodes=self.episodes,
+            seed=self.seed,
+            env_kwargs=self.env_kwargs,
+            max_episode_steps=self.max_episode_steps,
+            references=self.references,
+            max_envs=self.max_envs,
+            device=device,
+        )
+
+
+def evaluate(
+    act_fn: ActFn,
+    env: EnvSource,
+    *,
+    num_policies: int = 1,
+    episodes: int = 10,
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
+    max_episode_steps: int | None = None,
+    references: References | None = None,
+    max_envs: int = 64,
+    device: str | torch.device = "cpu",
+) -> EvalResult:
+    """Run ``episodes`` episodes of each of ``num_policies`` policies; return raw returns and lengths.
+
+    ``act_fn`` maps observations ``[P, W, *obs]`` (float32 on ``device``) to actions
+    ``[P, W, *act]``, where ``W = min(episodes, max(1, max_envs // P))`` sub-envs run per
+    policy. It is called under ``torch.no_grad()``. Box actions are clipped to the action
+    space's bounds; Discrete actions are cast to int64.
+    """
+    from gymnasium.spaces import Box, Discrete
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    if num_policies < 1 or episodes < 1 or max_envs < 1:
+        raise ConfigError(f"num_policies, episodes and max_envs must be >= 1, got {num_policies}, {episodes}, {max_envs}")
+    P, E = int(num_policies), int(episodes)
+    W = min(E, max(1, max_envs // P))
+    n = P * W
+    seeds = episode_seeds(seed, E)
+    device = torch.device(device)
+    t0 = time.perf_counter()
+
+    first = make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)
+    name = env_name(env, first)
+    fns: list[Callable[[], Any]] = [lambda: first] + [
+        (lambda: make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)) for _ in range(n - 1)
+    ]
+    venv = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.NEXT_STEP)
+    act_space = venv.single_action_space
+    obs_shape = tuple(venv.single_observation_space.shape)
+    if isinstance(act_space, Box):
+        act_shape, low, high = tuple(act_space.shape), act_space.low, act_space.high
+    elif isinstance(act_space, Discrete):
+        act_shape, low, high = (), None, None
+    else:
+        venv.close()
+        raise ConfigError(f"evaluate supports Box and Discrete action spaces, got {act_space}")
+
+    # slot (p, w) runs policy p; episode[p, w] is the episode index it is running, -1 when idle.
+    episode = np.tile(np.arange(W), (P, 1))  # [P, W]
+    next_episode = np.full(P, W)  # [P]
+    ret = np.zeros((P, W), dtype=np.float64)
+    length = np.zeros((P, W), dtype=np.int64)
+    returns = np.full((P, E), np.nan, dtype=np.float64)
+    lengths = np.zeros((P, E), dtype=np.int64)
+    env_steps = 0
+    try:
+        obs, _ = venv.reset(seed=[seeds[j] for j in episode.reshape(-1)])
+        while (episode >= 0).any():
+            obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device).reshape(P, W, *obs_shape)
+            with torch.no_grad():
+                act_t = act_fn(obs_t)
+            if tuple(act_t.shape) != (P, W, *act_shape):
+                raise ValueError(f"act_fn returned shape {tuple(act_t.shape)}, expected {(P, W, *act_shape)}")
+            actions = act_t.detach().cpu().numpy().reshape(n, *act_shape)
+            if low is not None:
+                actions = np.clip(actions.astype(act_space.dtype), low, high)
+            else:
+                actions = actions.astype(np.int64)
+            obs, reward, terminated, truncated, _ = venv.step(actions)
+            env_steps += n
+            active = episode >= 0  # [P, W]
+            ret += np.where(active, reward.reshape(P, W), 0.0)
+            length += active
+            done = active & (terminated | truncated).reshape(P, W)
+            if not done.any():
+                continue
+            reset_seeds: list[int | None] = [None] * n
+            reset_mask = np.zeros(n, dtype=np.bool_)
+            for p, w in zip(*np.nonzero(done)):  # episode ends only: not the hot path
+                j = episode[p, w]
+                returns[p, j], lengths[p, j] = ret[p, w], length[p, w]
+                ret[p, w], length[p, w] = 0.0, 0
+                if next_episode[p] < E:
+                    episode[p, w] = next_episode[p]
+                    next_episode[p] += 1
+                    reset_mask[p * W + w] = True
+                    reset_seeds[p * W + w] = seeds[episode[p, w]]
+                else:
+                    episode[p, w] = -1  # idle: whatever it does from now on is ignored
+            if reset_mask.any():
+                obs, _ = venv.reset(seed=reset_seeds, options={"reset_mask": reset_mask})
+    finally:
+        venv.close()
+    assert not np.isnan(returns).any() and (lengths > 0).all()
+    return EvalResult(
+        env_id=name,
+        returns=tuple(tuple(float(x) for x in row) for row in returns),
+        lengths=tuple(tuple(int(x) for x in row) for row in lengths),
+        seeds=seeds,
+        references=references,
+        wall_time_s=time.perf_counter() - t0,
+        env_steps=env_steps,
+    )
+
+
+def agent_act_fn(agent: Any) -> ActFn:
+    """The deterministic policy of an :class:`~offshift.algos.base.Agent` as an ``ActFn``."""
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        return agent.act(obs, explore=False)
+
+    return act
+
+
+def summarize(result: EvalResult) -> Sequence[dict[str, Any]]:
+    """One row per policy: mean/std raw return and normalized score (what progress bars and logs show)."""
+    return [
+        {"policy": p, "mean_return": m, "std_return": s, "normalized_score": z}
+        for p, (m, s, z) in enumerate(zip(result.mean_returns, result.std_returns, result.normalized_scores))
+    ]

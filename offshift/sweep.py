@@ -1,0 +1,498 @@
+"""Sweeps: a TOML spec expands to runs keyed by a hash of their config; finished keys are skipped.
+
+A spec (see ``leaderboards/*/spec.toml``)::
+
+    name = "offline-cpu"
+    kind = "offline"                 # or "online"
+    datasets = ["offshift/hopper-medium-10k-v0"]     # offline: dataset names/ids/paths
+    algorithms = ["bcq", "cql"]
+    shifts = [-8, 0, 1, 8, 20, 50]   # offline: batched into one process per group
+    terminal_modes = ["plain", "absorbing"]
+    scales = [1.0]
+    seeds = [0, 1, 2]
+    preset = "small"
+    [budget]                          # steps, eval_every, eval_episodes, checkpoint_every
+    steps = 5000
+    [overrides.bcq]                   # Config fields per algorithm
+    batch_size = 100
+
+    # online specs name envs and arms instead of datasets/algorithms/shifts:
+    envs = ["MountainCar-v0"]
+    [[arms]]
+    label = "DQN -0.5"
+    algo = "dqn"
+    overrides = { shift = -0.5 }
+
+**Keys.** Every single run (one dataset/env, algorithm, shift, terminal mode, scale, seed,
+budget, preset, overrides) has a *run key*: 16 hex digits of sha256 over its canonical
+JSON. Offline runs that differ only in shift are grouped into one batched process (the
+member axis): only the group's *missing* shifts are trained, so adding a shift or a seed
+to a spec does only the new work, and member m of a batch reproduces the single run.
+
+**Done.** A job writes one index file ``index/<run_key>.idx`` per run when it finishes
+(completed or failed, with the error), atomically; a key whose index says ``completed`` is
+skipped. Jobs take an exclusive lock file (``O_CREAT|O_EXCL``) in their folder, so two
+sweeps sharing a results folder never run the same job twice; a lock whose process is
+gone (same host) is stale and taken over. An interrupted job resumes from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import socket
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from offshift.atomic import write_json_atomic
+from offshift.errors import ConfigError
+from offshift.records import config_hash
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib  # type: ignore[no-redef]
+
+KINDS = ("offline", "online")
+BUDGET_FIELDS = ("steps", "eval_every", "eval_episodes", "checkpoint_every")
+
+
+# -- the spec ---------------------------------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class Arm:
+    """One online variant: an algorithm with fixed overrides, shown under ``label``."""
+
+    label: str
+    algo: str
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SweepSpec:
+    name: str
+    kind: str
+    seeds: tuple[int, ...]
+    budget: Mapping[str, int]
+    preset: str = "small"
+    datasets: tuple[str, ...] = ()
+    algorithms: tuple[str, ...] = ()
+    shifts: tuple[float, ...] = (0.0,)
+    terminal_modes: tuple[str, ...] = ("plain",)
+    scales: tuple[float, ...] = (1.0,)
+    gamma: float | None = None
+    overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    envs: tuple[str, ...] = ()
+    arms: tuple[Arm, ...] = ()
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ConfigError(f"kind must be one of {', '.join(KINDS)}, got '{self.kind}'")
+        if not self.seeds:
+            raise ConfigError("seeds must name at least one seed")
+        if "steps" not in self.budget:
+            raise ConfigError("budget.steps is required")
+        unknown = set(self.budget) - set(BUDGET_FIELDS)
+        if unknown:
+            raise ConfigError(f"budget has unknown field(s) {sorted(unknown)}; allowed: {', '.join(BUDGET_FIELDS)}")
+        if self.kind == "offline" and (not self.datasets or not self.algorithms):
+            raise ConfigError("an offline spec needs datasets and algorithms")
+        if self.kind == "online" and (not self.envs or not self.arms):
+            raise ConfigError("an online spec needs envs and arms")
+
+
+def load_spec(path: str | os.PathLike[str]) -> SweepSpec:
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such sweep spec") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    fields = {f.name for f in dataclasses.fields(SweepSpec)}
+    unknown = sorted(set(raw) - fields)
+    if unknown:
+        raise ConfigError(f"{path}: unknown field '{unknown[0]}' (allowed: {', '.join(sorted(fields))})")
+    try:
+        arms = tuple(Arm(**a) for a in raw.pop("arms", ()))
+        tuple_fields = ("seeds", "datasets", "algorithms", "shifts", "terminal_modes", "scales", "envs")
+        for name in tuple_fields:
+            if name in raw:
+                raw[name] = tuple(raw[name])
+        raw.setdefault("name", path.stem)
+        return SweepSpec(arms=arms, **raw)
+    except TypeError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+# -- expansion --------------------------------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class Job:
+    """One process: a group of runs (offline: several shifts batched) with their run keys."""
+
+    kind: str
+    params: Mapping[str, Any]
+    """Keyword arguments of :class:`OfflineRunConfig`/:class:`OnlineRunConfig` (JSON-able)."""
+    run_keys: tuple[str, ...]
+    """One per member/policy, in member order."""
+    labels: tuple[str, ...]
+
+    @property
+    def key(self) -> str:
+        return config_hash({"kind": self.kind, "params": self.params})
+
+    def describe(self) -> str:
+        p = self.params
+        where = p.get("dataset") or p.get("env_id")
+        return f"{p['algo']} {where} seed={p['seed'] if 'seed' in p else p['trainer']['seed']} {','.join(self.labels)}"
+
+
+def run_key(single: Mapping[str, Any]) -> str:
+    return config_hash(single)
+
+
+def expand(spec: SweepSpec) -> list[dict[str, Any]]:
+    """Every single run of the spec as a JSON-able dict (what the run key hashes)."""
+    runs: list[dict[str, Any]] = []
+    budget = dict(spec.budget)
+    if spec.kind == "offline":
+        for ds in spec.datasets:
+            for algo in spec.algorithms:
+                for mode in spec.terminal_modes:
+                    for k in spec.scales:
+                        for seed in spec.seeds:
+                            for b in spec.shifts:
+                                runs.append(
+                                    {
+                                        "kind": "offline",
+                                        "dataset": ds,
+                                        "algo": algo,
+                                        "preset": spec.preset,
+                                        "overrides": dict(spec.overrides.get(algo, {})),
+                                        "terminal_mode": mode,
+                                        "gamma": spec.gamma,
+                                        "scale": float(k),
+                                        "shift": float(b),
+                                        "seed": int(seed),
+                                        "budget": budget,
+                                        "device": spec.device,
+                                    }
+                                )
+    else:
+        for env in spec.envs:
+            for arm in spec.arms:
+                for seed in spec.seeds:
+                    runs.append(
+                        {
+                            "kind": "online",
+                            "env_id": env,
+                            "algo": arm.algo,
+                            "label": arm.label,
+                            "preset": spec.preset,
+                            "overrides": {**dict(spec.overrides.get(arm.algo, {})), **dict(arm.overrides)},
+                            "seed": int(seed),
+                            "budget": budget,
+                            "device": spec.device,
+                        }
+                    )
+    return runs
+
+
+def plan(spec: SweepSpec, results: str | os.PathLike[str]) -> tuple[list[Job], int]:
+    """Jobs for the runs not yet completed, and how many runs were skipped as done."""
+    index = Path(results) / "index"
+    todo, skipped = [], 0
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for single in expand(spec):
+        key = run_key(single)
+        if _index_status(index / f"{key}.idx") == "completed":
+            skipped += 1
+            continue
+        single = {**single, "_key": key}
+        if single["kind"] == "offline":
+            g = config_hash({k: v for k, v in single.items() if k not in ("shift", "_key")})
+        else:
+            g = key
+        groups.setdefault(g, []).append(single)
+    for members in groups.values():
+        todo.append(_job(members))
+    return todo, skipped
+
+
+def _index_status(path: Path) -> str | None:
+    try:
+        return json.loads(path.read_text()).get("status")
+    except (FileNotFoundError, json.JSONDecodeError, AttributeError):
+        return None
+
+
+def _job(members: Sequence[Mapping[str, Any]]) -> Job:
+    first = members[0]
+    b = first["budget"]
+    if first["kind"] == "offline":
+        params = {
+            "algo": first["algo"],
+            "dataset": first["dataset"],
+            "preset": first["preset"],
+            "overrides": first["overrides"],
+            "shifts": [m["shift"] for m in members],
+            "scale": first["scale"],
+            "terminal_mode": first["terminal_mode"],
+            "gamma": first["gamma"],
+            "trainer": {
+                "steps": int(b["steps"]),
+                "seed": first["seed"],
+                "eval_every": int(b.get("eval_every", 0)),
+                "eval_episodes": int(b.get("eval_episodes", 10)),
+                "checkpoint_every": int(b.get("checkpoint_every", b.get("eval_every", 0))),
+                "device": first["device"],
+            },
+        }
+        labels = tuple(f"{m['shift']:+g}" for m in members)
+    else:
+        params = {
+            "algo": first["algo"],
+            "env_id": first["env_id"],
+            "steps": int(b["steps"]),
+            "seed": first["seed"],
+            "preset": first["preset"],
+            "overrides": first["overrides"],
+            "eval_every": int(b.get("eval_every", 5000)),
+            "eval_episodes": int(b.get("eval_episodes", 10)),
+            "checkpoint_every": int(b.get("checkpoint_every", b.get("eval_every", 5000))),
+            "device": first["device"],
+        }
+        labels = (first["label"],)
+    return Job(kind=first["kind"], params=params, run_keys=tuple(m["_key"] for m in members), labels=labels)
+
+
+# -- running one job --------------------------------------------------------------------
+class _Lock:
+    """An exclusive lock file; a lock left by a dead process on this host is taken over."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.held = False
+
+    def acquire(self) -> bool:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                if self._stale():
+                    try:
+                        self.path.unlink()
+                    except FileNotFoundError:
+                        pass
+                    continue
+                return False
+            with os.fdopen(fd, "w") as f:
+                json.dump({"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()}, f)
+            self.held = True
+            return True
+        return False
+
+    def _stale(self) -> bool:
+        try:
+            info = json.loads(self.path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return False  # being written right now, or just removed
+        if info.get("host") != socket.gethostname():
+            return False
+        try:
+            os.kill(int(info["pid"]), 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:
+            return False
+        return False
+
+    def release(self) -> None:
+        if self.held:
+            try:
+                self.path.unlink()
+            except FileNotFoundError:
+                pass
+            self.held = False
+
+
+def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, command: str | None = None) -> dict[str, Any]:
+    """Train one job under ``results/runs/<job key>/``; write its index entries. Never raises."""
+    if not isinstance(job, Job):
+        job = Job(**job)
+    import torch
+
+    torch.set_num_threads(max(1, int(threads)))
+    out = Path(results) / "runs" / job.key
+    index = Path(results) / "index"
+    lock = _Lock(out / ".lock")
+    if not lock.acquire():
+        return {"job": job.key, "status": "busy"}
+    try:
+        if all(_index_status(index / f"{k}.idx") == "completed" for k in job.run_keys):
+            return {"job": job.key, "status": "elsewhere"}  # finished by another sweep meanwhile
+        try:
+            records = _train(job, out, command)
+            statuses = [r.status for r in records]
+            for key, rec in zip(job.run_keys, records):
+                write_json_atomic(
+                    index / f"{key}.idx",
+                    {"status": rec.status, "record": str(Path("runs") / job.key), "policy_index": rec.policy_index,
+                     "labels": list(job.labels), "error": rec.error},
+                )
+            status = "completed" if all(s == "completed" for s in statuses) else "failed"
+            return {"job": job.key, "status": status}
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # a failed run must not stop the sweep
+            msg = f"{type(exc).__name__}: {exc}"
+            for key in job.run_keys:
+                write_json_atomic(index / f"{key}.idx", {"status": "failed", "record": str(Path("runs") / job.key),
+                                                          "labels": list(job.labels), "error": msg})
+            (out / "error.txt").parent.mkdir(parents=True, exist_ok=True)
+            (out / "error.txt").write_text(traceback.format_exc())
+            return {"job": job.key, "status": "failed", "error": msg}
+    finally:
+        lock.release()
+
+
+def _train(job: Job, out: Path, command: str | None) -> list[Any]:
+    p = dict(job.params)
+    if job.kind == "offline":
+        from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
+
+        trainer = TrainerConfig(batch_size=_batch_size(p["algo"], p["preset"], p["overrides"]), **p.pop("trainer"))
+        run = OfflineRunConfig(trainer=trainer, **{**p, "shifts": tuple(p["shifts"])})
+        return train_offline(run, out, resume=True, progress=False, command=command)
+    from offshift.online import OnlineRunConfig, train_online
+
+    return train_online(OnlineRunConfig(**p), out, resume=True, progress=False, command=command)
+
+
+def _batch_size(algo: str, preset: str, overrides: Mapping[str, Any]) -> int:
+    from offshift.algos.registry import algorithm_module
+    from offshift.train import build_algo_config
+
+    cfg, _ = build_algo_config(algorithm_module(algo, kind="offline"), preset, overrides, None)
+    return int(cfg.batch_size)
+
+
+# -- executors --------------------------------------------------------------------------
+def threads_per_worker(workers: int) -> int:
+    """Split this machine's cores evenly (at least one thread each)."""
+    return max(1, (os.cpu_count() or 1) // max(1, workers))
+
+
+def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, command: str | None = None,
+              on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """Run jobs in ``workers`` local processes (in this process when ``workers == 1``)."""
+    threads = threads_per_worker(workers)
+    out: list[dict[str, Any]] = []
+    if workers <= 1:
+        for job in jobs:
+            r = run_job(job, results, threads, command)
+            out.append(r)
+            if on_result:
+                on_result(r)
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(run_job, dataclasses.asdict(j), results, threads, command) for j in jobs]
+        for fut in as_completed(futures):
+            r = fut.result()
+            out.append(r)
+            if on_result:
+                on_result(r)
+    return out
+
+
+def run_ray(jobs: Sequence[Job], results: str, *, address: str | None = None, threads: int = 1,
+            command: str | None = None, on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """Run jobs as Ray tasks (``num_cpus=threads`` each) on a running cluster or a local instance.
+
+    Every worker must see ``results`` as a shared filesystem path (the records are files).
+    """
+    try:
+        import ray
+    except ModuleNotFoundError:
+        raise ConfigError("the ray executor needs Ray: pip install 'offshift[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        else:
+            # A private local instance: loopback only, no dashboard.
+            ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, log_to_driver=False,
+                     _node_ip_address="127.0.0.1")
+        started = True
+    try:
+        task = ray.remote(num_cpus=threads)(run_job)
+        pending = {task.remote(dataclasses.asdict(j), results, threads, command): j for j in jobs}
+        out = []
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                pending.pop(ref)
+                r = ray.get(ref)
+                out.append(r)
+                if on_result:
+                    on_result(r)
+        return out
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *, workers: int = 1,
+          executor: str = "local", address: str | None = None, command: str | None = None,
+          progress: bool | None = None, dry_run: bool = False) -> dict[str, Any]:
+    """Plan and run a sweep; return counts of runs done/skipped/failed and the jobs' results."""
+    spec = load_spec(spec_path)
+    results = str(results)
+    jobs, skipped = plan(spec, results)
+    total_runs = sum(len(j.run_keys) for j in jobs) + skipped
+    summary: dict[str, Any] = {"spec": spec.name, "runs": total_runs, "skipped": skipped, "jobs": len(jobs)}
+    if dry_run:
+        summary["plan"] = [j.describe() for j in jobs]
+        return summary
+    from tqdm.auto import tqdm
+
+    counts = {"completed": 0, "failed": 0, "busy": 0, "elsewhere": 0}
+    bar = tqdm(total=len(jobs), unit="job", desc=f"sweep {spec.name}", disable=(not progress) if progress is not None else None)
+
+    def on_result(r: Mapping[str, Any]) -> None:
+        counts[r["status"] if r["status"] in counts else "failed"] += 1
+        bar.update(1)
+        bar.set_postfix(done=counts["completed"], failed=counts["failed"], busy=counts["busy"] + counts["elsewhere"],
+                        left=len(jobs) - sum(counts.values()))
+        if r["status"] == "failed":
+            tqdm.write(f"job {r['job']} failed: {r.get('error', 'see its run record')}", file=sys.stderr)
+
+    try:
+        if executor == "local":
+            res = run_local(jobs, results, workers=workers, command=command, on_result=on_result)
+        elif executor == "ray":
+            res = run_ray(jobs, results, address=address, threads=threads_per_worker(workers), command=command,
+                          on_result=on_result)
+        else:
+            raise ConfigError(f"executor must be 'local' or 'ray', got '{executor}'")
+    finally:
+        bar.close()
+    summary.update(counts)
+    summary["results"] = res
+    return summary
+
+
+def iter_index(results: str | os.PathLike[str]) -> Iterable[tuple[str, Mapping[str, Any]]]:
+    for f in sorted((Path(results) / "index").glob("*.idx")):
+        yield f.stem, json.loads(f.read_text())

@@ -1,0 +1,952 @@
+"""The one training loop, offline and online, and the offline run that drives it.
+
+:class:`Trainer` repeats, for ``steps`` steps::
+
+    [online]  collector.collect(agent, buffer, env_steps_per_step)   # env -> buffer
+    for _ in range(updates_per_step):                                 # after update_after
+        metrics = agent.update(buffer.sample(batch_size))             # tensors, no sync
+    every log_every        -> CSV (+ TensorBoard) of window means     # the only metric sync
+    every eval_every       -> evaluate(agent.act) -> learning curve   # raw env returns
+    every checkpoint_every -> checkpoint (agent, buffer, collector, trainer state)
+
+and writes one :class:`~offshift.records.RunRecord` per policy. Offline and online differ
+only in whether a collector feeds the buffer.
+
+Resume is exact: a checkpoint holds every piece of state the remaining steps read
+(parameters, optimizer moments, every generator, the metric window, the curve), and
+evaluation is stateless (fresh envs reset with recorded seeds), so N steps, a checkpoint
+and N more steps give the same parameters and record numbers as 2N uninterrupted steps
+(tested). Checkpoints hold tensors and plain containers only and load with
+``torch.load(weights_only=True)``; one written under another config is refused
+(:class:`CheckpointError`, by config hash).
+
+Failure handling: non-finite metrics (or parameters, at checkpoint time) stop training
+without writing a checkpoint -- the last good one stays -- and the records say ``failed``
+and why (:class:`TrainingError`). Ctrl-C is caught at the next step boundary: a
+checkpoint is written there, the records say ``interrupted``, and KeyboardInterrupt is
+re-raised (a second Ctrl-C stops at once, leaving the last periodic checkpoint).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import re
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+import torch
+
+from offshift.algos.base import Agent
+from offshift.atomic import atomic_path
+from offshift.buffer import Buffer
+from offshift.errors import CheckpointError, ConfigError, OffshiftError, TrainingError
+from offshift.evaluate import EvalResult, EvalSpec, agent_act_fn
+from offshift.records import (
+    EvalPoint,
+    RunRecord,
+    TrainEpisode,
+    code_version,
+    machine_info,
+    now_iso,
+    package_versions,
+)
+
+CHECKPOINT_FORMAT = 1
+_CKPT_RE = re.compile(r"^step_(\d+)\.pt$")
+
+
+# -- configuration ----------------------------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class TrainerConfig:
+    """How long to train and how often to log, evaluate and checkpoint."""
+
+    steps: int
+    """Trainer steps. Offline: one gradient update each. Online: env steps, then updates."""
+    batch_size: int = 256
+    """Minibatch size of every update (the algorithm's authors' value is set by the caller)."""
+    seed: int = 0
+    """Run seed: buffer sampling, agent initialisation and evaluation episodes derive from it."""
+    eval_every: int = 5000
+    """Evaluate every N steps (and always after the last step); 0 = only after the last."""
+    eval_episodes: int = 10
+    """Evaluation episodes per policy."""
+    checkpoint_every: int = 5000
+    """Checkpoint every N steps (and after the last step); 0 = only after the last."""
+    log_every: int = 1000
+    """Log window means of the update metrics every N steps (the only device->host sync)."""
+    keep_checkpoints: int = 2
+    """Most recent checkpoints kept on disk."""
+    device: str = "cpu"
+    env_steps_per_step: int = 1
+    """Online only: environment steps the collector takes per trainer step."""
+    update_after: int = 0
+    """Online only: steps of collection before the first update (warm-up)."""
+    updates_per_step: int = 1
+    """Gradient updates per trainer step (after ``update_after``)."""
+    max_eval_envs: int = 64
+    """Sub-envs of the evaluation vector env (all policies together)."""
+
+    def __post_init__(self) -> None:
+        positive = ("steps", "batch_size", "eval_episodes", "log_every", "keep_checkpoints", "max_eval_envs")
+        for name in positive:
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ConfigError(f"trainer {name} must be an integer >= 1, got {getattr(self, name)!r}")
+        for name in ("eval_every", "checkpoint_every", "update_after", "env_steps_per_step", "updates_per_step"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ConfigError(f"trainer {name} must be an integer >= 0, got {getattr(self, name)!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"trainer seed must be an integer >= 0, got {self.seed!r}")
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise ConfigError(f"device must be 'cpu', 'cuda' or 'cuda:N', got '{self.device}'")
+
+    # Fields that cannot change any number of a run: left out of config hashes, so that a
+    # resumed run may log or checkpoint at another rate.
+    BOOKKEEPING = ("checkpoint_every", "log_every", "keep_checkpoints")
+
+    def numbers_dict(self) -> dict[str, Any]:
+        """The fields that determine the run's numbers (what config hashes cover)."""
+        d = dataclasses.asdict(self)
+        for k in self.BOOKKEEPING:
+            d.pop(k)
+        return d
+
+
+def resolve_device(name: str) -> torch.device:
+    """``cpu`` or an available CUDA device; :class:`ConfigError` otherwise."""
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"--device {name}: CUDA is not available on this machine (torch {torch.__version__})")
+        dev = torch.device(name)
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) present")
+        return dev
+    if name != "cpu":
+        raise ConfigError(f"device must be 'cpu', 'cuda' or 'cuda:N', got '{name}'")
+    return torch.device("cpu")
+
+
+def derive_seed(seed: int, stream: int) -> int:
+    """An independent 63-bit seed for one use (``stream``) of the run seed."""
+    return int(np.random.SeedSequence([int(seed), int(stream)]).generate_state(2, dtype=np.uint32).view(np.uint64)[0] >> 1)
+
+
+BUFFER_SEED_STREAM = 1
+
+
+# -- online collection ------------------------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class EpisodeStats:
+    """A training episode a collector finished: raw task return (no shift, no bonus)."""
+
+    episode_return: float
+    length: int
+    policy: int | None = None
+    """Policy that acted (None: the process's only behaviour policy)."""
+
+
+@runtime_checkable
+class Collector(Protocol):
+    """Steps environments with the agent and appends transitions to the buffer (online training).
+
+    ``collect`` runs ``steps`` environment steps (per env) with ``agent.act(obs,
+    explore=True)`` (or random actions during its own warm-up), adds each transition to
+    ``buffer`` with its reward columns already relabeled, and returns the episodes that
+    finished. ``state_dict`` must hold tensors and plain containers only (it is loaded
+    with ``weights_only=True``) and everything needed to continue bit-exactly: env
+    state, the current episode's partial return, generators.
+    """
+
+    def collect(self, agent: Agent, buffer: Buffer, steps: int) -> list[EpisodeStats]: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+# -- logs -------------------------------------------------------------------------------
+class CsvLog:
+    """A CSV file of rows keyed by ``step``; on resume, rows after the resumed step are dropped."""
+
+    def __init__(self, path: Path, *, keep_until: int | None) -> None:
+        self.path = path
+        self.rows: list[dict[str, Any]] = []
+        self.header: list[str] = []
+        if keep_until is not None and path.exists():
+            with path.open(newline="") as f:
+                reader = csv.DictReader(f)
+                self.header = list(reader.fieldnames or [])
+                self.rows = [r for r in reader if r.get("step") and int(r["step"]) <= keep_until]
+        self._rewrite()
+
+    def _rewrite(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(self.path, overwrite=True) as tmp:
+            with tmp.open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=self.header)
+                if self.header:
+                    w.writeheader()
+                w.writerows(self.rows)
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        row = {k: _fmt(v) for k, v in row.items()}
+        self.rows.append(row)
+        if not self.header or any(k not in self.header for k in row):
+            self.header += [k for k in row if k not in self.header]
+            self._rewrite()
+            return
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.header).writerow(row)
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return repr(v)
+    return "" if v is None else v
+
+
+def _tensorboard(out_dir: Path, purge_step: int | None) -> Any:
+    """A SummaryWriter when TensorBoard is installed, else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out_dir / "tensorboard"), purge_step=purge_step)
+
+
+# -- checkpoints ------------------------------------------------------------------------
+def checkpoint_dir(out_dir: str | os.PathLike[str]) -> Path:
+    return Path(out_dir) / "checkpoints"
+
+
+def list_checkpoints(out_dir: str | os.PathLike[str]) -> list[tuple[int, Path]]:
+    """``(step, path)`` of every checkpoint in ``out_dir``, oldest first."""
+    d = checkpoint_dir(out_dir)
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT_RE.match(p.name))]
+    return sorted(found)
+
+
+def load_checkpoint(path: Path, *, key: str, device: torch.device) -> dict[str, Any]:
+    """Load with ``weights_only=True``; refuse a checkpoint written under another config."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - unpickling errors have many types
+        raise CheckpointError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not an offshift checkpoint (format {CHECKPOINT_FORMAT})")
+    if state.get("key") != key:
+        raise CheckpointError(
+            f"{path}: checkpoint belongs to another configuration (config hash {state.get('key')}, "
+            f"this run is {key}); use another --out or the original settings"
+        )
+    return state
+
+
+def nonfinite_tensors(state: Any, prefix: str = "") -> list[str]:
+    """Names of floating tensors in a nested state that hold NaN or inf."""
+    out: list[str] = []
+    if isinstance(state, torch.Tensor):
+        if state.is_floating_point() and not bool(torch.isfinite(state).all()):
+            out.append(prefix or "<tensor>")
+    elif isinstance(state, Mapping):
+        for k, v in state.items():
+            out += nonfinite_tensors(v, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(state, (list, tuple)):
+        for i, v in enumerate(state):
+            out += nonfinite_tensors(v, f"{prefix}[{i}]")
+    return out
+
+
+def _point_to_state(p: EvalPoint) -> dict[str, Any]:
+    return dataclasses.asdict(p) | {"returns": list(p.returns), "lengths": list(p.lengths)}
+
+
+def _point_from_state(d: Mapping[str, Any]) -> EvalPoint:
+    return EvalPoint(
+        step=int(d["step"]),
+        mean_return=float(d["mean_return"]),
+        std_return=float(d["std_return"]),
+        normalized_score=None if d["normalized_score"] is None else float(d["normalized_score"]),
+        returns=tuple(float(x) for x in d["returns"]),
+        lengths=tuple(int(x) for x in d["lengths"]),
+    )
+
+
+class _Interrupt:
+    """SIGINT -> a flag checked at step boundaries; a second SIGINT raises at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+        self._installed = False
+
+    def __enter__(self) -> "_Interrupt":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+class _NonFinite(Exception):
+    def __init__(self, names: Sequence[str], where: str) -> None:
+        super().__init__(f"non-finite {where} {', '.join(names)}")
+        self.names, self.where = list(names), where
+
+
+# -- the loop ---------------------------------------------------------------------------
+class Trainer:
+    """The one loop. ``records`` are templates (one per policy) that the Trainer completes.
+
+    ``checkpoint_key`` is the hash of the whole process config: a checkpoint carrying
+    another key is refused on resume. ``eval_spec`` gives the env and references; its
+    episodes, seed and sub-env count are taken from ``config``.
+    """
+
+    def __init__(
+        self,
+        agent: Agent,
+        buffer: Buffer,
+        config: TrainerConfig,
+        *,
+        eval_spec: EvalSpec,
+        records: Sequence[RunRecord],
+        out_dir: str | os.PathLike[str],
+        checkpoint_key: str,
+        collector: Collector | None = None,
+        progress: bool | None = None,
+        on_step: Callable[[int], None] | None = None,
+    ) -> None:
+        if len(records) != agent.num_policies:
+            raise ValueError(f"need one record template per policy: {len(records)} != {agent.num_policies}")
+        self.agent = agent
+        self.buffer = buffer
+        self.config = config
+        self.device = resolve_device(config.device)
+        self.eval_spec = dataclasses.replace(
+            eval_spec, episodes=config.eval_episodes, seed=config.seed, max_envs=config.max_eval_envs
+        )
+        self.templates = list(records)
+        self.out_dir = Path(out_dir)
+        self.key = checkpoint_key
+        self.collector = collector
+        self.progress = progress
+        self.on_step = on_step  # test hook, called after each step's updates
+        P = agent.num_policies
+        self.step = 0
+        self.updates = 0
+        self.env_steps = 0
+        self.curves: list[list[EvalPoint]] = [[] for _ in range(P)]
+        self.train_episodes: list[tuple[int, EpisodeStats]] = []
+        self.metric_sums: dict[str, torch.Tensor] = {}
+        self.metric_count = 0
+        self.train_time = 0.0
+        self.wall_time = 0.0
+        self.last_checkpoint_step: int | None = None
+        self.last_checked_step = 0
+        self._segment_start = time.perf_counter()
+
+    # -- public -------------------------------------------------------------------------
+    def run(self, *, resume: bool = False) -> list[RunRecord]:
+        """Train to ``config.steps`` (from the latest checkpoint with ``resume``); return the records."""
+        cfg = self.config
+        existing = list_checkpoints(self.out_dir)
+        if existing and not resume:
+            raise ConfigError(
+                f"{self.out_dir} already holds a run (checkpoints up to step {existing[-1][0]}); "
+                "pass --resume to continue it or choose another --out"
+            )
+        if resume and existing:
+            self._restore(existing[-1][1])
+        t_session = time.perf_counter()
+        wall_at_start = self.wall_time
+        keep = self.step if resume else None  # a fresh run starts its logs afresh
+        self.log = CsvLog(self.out_dir / "log.csv", keep_until=keep)
+        self.eval_log = CsvLog(self.out_dir / "eval.csv", keep_until=keep)
+        self.episode_log = CsvLog(self.out_dir / "episodes.csv", keep_until=keep) if self.collector is not None else None
+        self.tb = _tensorboard(self.out_dir, purge_step=self.step + 1 if resume and self.step else None)
+        self._write_records("running", None)
+
+        from tqdm.auto import tqdm
+
+        pbar = tqdm(
+            total=cfg.steps,
+            initial=self.step,
+            unit="step",
+            dynamic_ncols=True,
+            disable=(not self.progress) if self.progress is not None else None,
+            desc=self.templates[0].algorithm,
+        )
+        status, error = "completed", None
+        interrupt = _Interrupt()
+        try:
+            with interrupt:
+                seg = self._segment_start = time.perf_counter()
+                while self.step < cfg.steps:
+                    if interrupt.requested:
+                        raise KeyboardInterrupt
+                    self._one_step()
+                    self.step += 1
+                    pbar.update(1)
+                    if self.on_step is not None:
+                        self.on_step(self.step)
+                    due_log = self.step % cfg.log_every == 0 or self.step == cfg.steps
+                    due_eval = (cfg.eval_every and self.step % cfg.eval_every == 0) or self.step == cfg.steps
+                    due_ckpt = (cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0) or self.step == cfg.steps
+                    if due_log or due_eval or due_ckpt:
+                        self._sync()
+                        self.train_time += time.perf_counter() - seg
+                        self.wall_time = wall_at_start + time.perf_counter() - t_session
+                        if due_log:
+                            self._log()
+                        if due_eval:
+                            self._check_metrics()
+                            self._evaluate(pbar)
+                        if due_ckpt:
+                            self._save_checkpoint()
+                        seg = self._segment_start = time.perf_counter()
+                # a Ctrl-C during the last step's bookkeeping: the run is complete anyway
+        except KeyboardInterrupt:
+            status = "interrupted"
+            error = f"interrupted by the user at step {self.step}"
+            if interrupt.requested and self.last_checkpoint_step != self.step:
+                self.train_time += time.perf_counter() - self._segment_start  # the step boundary is clean
+                self.wall_time = wall_at_start + time.perf_counter() - t_session
+                try:
+                    self._save_checkpoint()
+                except _NonFinite as nf:
+                    status, error = "failed", self._nonfinite_message(nf)
+            self.wall_time = wall_at_start + time.perf_counter() - t_session
+            pbar.close()
+            self._write_records(status, error)
+            self._close_logs()
+            raise
+        except _NonFinite as nf:
+            self.wall_time = wall_at_start + time.perf_counter() - t_session
+            pbar.close()
+            message = self._nonfinite_message(nf)
+            self._write_records("failed", message)
+            self._close_logs()
+            raise TrainingError(message) from None
+        except BaseException as exc:
+            self.wall_time = wall_at_start + time.perf_counter() - t_session
+            pbar.close()
+            self._write_records("failed", f"{type(exc).__name__}: {exc}")
+            self._close_logs()
+            raise
+        pbar.close()
+        self.wall_time = wall_at_start + time.perf_counter() - t_session
+        records = self._write_records(status, error)
+        self._close_logs()
+        return records
+
+    # -- one step -----------------------------------------------------------------------
+    def _one_step(self) -> None:
+        cfg = self.config
+        if self.collector is not None and cfg.env_steps_per_step:
+            finished = self.collector.collect(self.agent, self.buffer, cfg.env_steps_per_step)
+            self.env_steps += cfg.env_steps_per_step
+            for ep in finished:
+                self.train_episodes.append((self.step + 1, ep))
+                assert self.episode_log is not None
+                self.episode_log.write(
+                    {"step": self.step + 1, "policy": ep.policy, "return": ep.episode_return, "length": ep.length}
+                )
+        if self.step >= cfg.update_after:
+            for _ in range(cfg.updates_per_step):
+                metrics = self.agent.update(self.buffer.sample(cfg.batch_size))
+                self._accumulate(metrics)
+                self.updates += 1
+
+    @torch.no_grad()  # a metric that still requires grad must not chain the sums into its graph
+    def _accumulate(self, metrics: Mapping[str, torch.Tensor]) -> None:
+        sums = self.metric_sums
+        for name, value in metrics.items():
+            if name in sums:
+                sums[name].add_(value)  # float64 += float32: promoted in place, on the device, no sync
+            else:
+                v = value if isinstance(value, torch.Tensor) else torch.as_tensor(float(value))
+                sums[name] = v.detach().to(device=self.device, dtype=torch.float64).clone()
+        self.metric_count += 1
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    # -- bookkeeping --------------------------------------------------------------------
+    def _check_metrics(self) -> None:
+        """One host sync: are all metrics of the current window finite?"""
+        if not self.metric_sums:
+            self.last_checked_step = self.step
+            return
+        flags = torch.stack([torch.isfinite(v).all() for v in self.metric_sums.values()])
+        if not bool(flags.all()):
+            bad = [k for k, ok in zip(self.metric_sums, flags.tolist()) if not ok]
+            raise _NonFinite(bad, "training metric(s)")
+        self.last_checked_step = self.step
+
+    def _nonfinite_message(self, nf: _NonFinite) -> str:
+        last = self.last_checkpoint_step
+        keep = f"last good checkpoint: step {last}" if last is not None else "no checkpoint was written"
+        return (
+            f"{nf} between steps {self.last_checked_step} and {self.step}; training stopped ({keep}). "
+            "Lower the learning rate or the shift/scale, or check the dataset's rewards"
+        )
+
+    def _log(self) -> None:
+        self._check_metrics()
+        row: dict[str, Any] = {"step": self.step, "updates": self.updates, "env_steps": self.env_steps}
+        row["wall_time_s"] = round(self.wall_time, 3)
+        row["updates_per_s"] = self.updates / self.train_time if self.train_time > 0 else None
+        if self.metric_count:
+            means = {k: (v / self.metric_count) for k, v in self.metric_sums.items()}
+            for k, v in means.items():
+                flat = v.reshape(-1).tolist()
+                if len(flat) == 1:
+                    row[k] = flat[0]
+                else:
+                    row[f"{k}/mean"] = float(np.mean(flat))
+                    row.update({f"{k}/m{i}": x for i, x in enumerate(flat)})
+        self.log.write(row)
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "step" and isinstance(v, (int, float)):
+                    self.tb.add_scalar(f"train/{k}", v, self.step)
+        self.metric_sums = {}
+        self.metric_count = 0
+
+    def _evaluate(self, pbar: Any) -> EvalResult:
+        result = self.eval_spec.run(agent_act_fn(self.agent), num_policies=self.agent.num_policies, device=self.device)
+        for p, curve in enumerate(self.curves):
+            point = EvalPoint(
+                step=self.step,
+                mean_return=result.mean_returns[p],
+                std_return=result.std_returns[p],
+                normalized_score=result.normalized_scores[p],
+                returns=result.returns[p],
+                lengths=result.lengths[p],
+            )
+            curve.append(point)
+            self.eval_log.write(
+                {
+                    "step": self.step,
+                    "policy": p,
+                    "mean_return": point.mean_return,
+                    "std_return": point.std_return,
+                    "normalized_score": point.normalized_score,
+                }
+            )
+            if self.tb is not None:
+                self.tb.add_scalar(f"eval/return/p{p}", point.mean_return, self.step)
+                if point.normalized_score is not None:
+                    self.tb.add_scalar(f"eval/normalized_score/p{p}", point.normalized_score, self.step)
+        scores = [s for s in result.normalized_scores if s is not None]
+        if scores:
+            pbar.set_postfix_str(f"score {' '.join(f'{s:.1f}' for s in scores)}", refresh=False)
+        else:
+            pbar.set_postfix_str(f"return {' '.join(f'{r:.1f}' for r in result.mean_returns)}", refresh=False)
+        self._write_records("running", None)
+        return result
+
+    # -- checkpoints --------------------------------------------------------------------
+    def _trainer_state(self) -> dict[str, Any]:
+        return {
+            "step": self.step,
+            "updates": self.updates,
+            "env_steps": self.env_steps,
+            "curves": [[_point_to_state(p) for p in c] for c in self.curves],
+            "train_episodes": [
+                [s, e.episode_return, e.length, -1 if e.policy is None else e.policy] for s, e in self.train_episodes
+            ],
+            "metric_sums": dict(self.metric_sums),
+            "metric_count": self.metric_count,
+            "train_time": self.train_time,
+            "wall_time": self.wall_time,
+            "last_checked_step": self.last_checked_step,
+        }
+
+    def _save_checkpoint(self) -> Path:
+        self._check_metrics()
+        agent_state = self.agent.state_dict()
+        bad = nonfinite_tensors(agent_state)
+        if bad:
+            raise _NonFinite(bad[:5], "agent state")
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "key": self.key,
+            "step": self.step,
+            "agent": agent_state,
+            "buffer": self.buffer.state_dict(include_data=self.collector is not None),
+            "collector": None if self.collector is None else self.collector.state_dict(),
+            "trainer": self._trainer_state(),
+        }
+        path = checkpoint_dir(self.out_dir) / f"step_{self.step:09d}.pt"
+        with atomic_path(path, overwrite=True) as tmp:
+            torch.save(state, tmp)
+        self.last_checkpoint_step = self.step
+        for _, old in list_checkpoints(self.out_dir)[: -self.config.keep_checkpoints]:
+            old.unlink(missing_ok=True)
+        return path
+
+    def _restore(self, path: Path) -> None:
+        state = load_checkpoint(path, key=self.key, device=self.device)
+        try:
+            self.agent.load_state_dict(state["agent"])
+            self.buffer.load_state_dict(state["buffer"])
+            if self.collector is not None:
+                if state["collector"] is None:
+                    raise CheckpointError(f"{path}: checkpoint has no collector state (an offline run?)")
+                self.collector.load_state_dict(state["collector"])
+            t = state["trainer"]
+            self.step = int(t["step"])
+            self.updates = int(t["updates"])
+            self.env_steps = int(t["env_steps"])
+            self.curves = [[_point_from_state(p) for p in c] for c in t["curves"]]
+            self.train_episodes = [
+                (int(s), EpisodeStats(episode_return=float(r), length=int(n), policy=None if p < 0 else int(p)))
+                for s, r, n, p in t["train_episodes"]
+            ]
+            self.metric_sums = {k: v.to(self.device) for k, v in t["metric_sums"].items()}
+            self.metric_count = int(t["metric_count"])
+            self.train_time = float(t["train_time"])
+            self.wall_time = float(t["wall_time"])
+            self.last_checked_step = int(t["last_checked_step"])
+        except OffshiftError:
+            raise
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"{path}: checkpoint does not fit this run ({type(exc).__name__}: {exc})") from None
+        if len(self.curves) != self.agent.num_policies:
+            raise CheckpointError(f"{path}: checkpoint has {len(self.curves)} policies, this run {self.agent.num_policies}")
+        self.last_checkpoint_step = self.step
+
+    # -- records ------------------------------------------------------------------------
+    def _write_records(self, status: str, error: str | None) -> list[RunRecord]:
+        out: list[RunRecord] = []
+        code, packages = code_version(), package_versions()
+        machine = machine_info(str(self.device))
+        ups = self.updates / self.train_time if self.train_time > 0 and self.updates else None
+        for p, template in enumerate(self.templates):
+            curve = tuple(self.curves[p])
+            best = max(curve, key=lambda pt: pt.mean_return) if curve else None
+            final = curve[-1] if status == "completed" and curve and curve[-1].step == self.step else None
+            episodes = tuple(
+                TrainEpisode(step=s, episode_return=e.episode_return, length=e.length)
+                for s, e in self.train_episodes
+                if e.policy is None or e.policy == p
+            )
+            rec = dataclasses.replace(
+                template,
+                trainer_config=dataclasses.asdict(self.config),
+                device=str(self.device),
+                references=None if self.eval_spec.references is None else self.eval_spec.references.to_dict(),
+                eval_env=self.eval_spec.env if isinstance(self.eval_spec.env, str) else template.env_id,
+                eval_seeds=_eval_seeds(self.eval_spec),
+                curve=curve,
+                final=final,
+                best=best,
+                train_episodes=episodes,
+                status=status,
+                error=error,
+                steps_done=self.step,
+                env_steps=self.env_steps,
+                wall_time_s=self.wall_time,
+                updates_per_s=ups,
+                code=code,
+                packages=packages,
+                machine=machine,
+                created=now_iso(),
+            )
+            rec.save(record_path(self.out_dir, rec))
+            out.append(rec)
+        return out
+
+    def _close_logs(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _eval_seeds(spec: EvalSpec) -> tuple[int, ...]:
+    from offshift.evaluate import episode_seeds
+
+    return episode_seeds(spec.seed, spec.episodes)
+
+
+def record_path(out_dir: str | os.PathLike[str], record: RunRecord) -> Path:
+    """``OUT/records/<policy>_<shift tag>.json``: one file per policy of the process."""
+    from offshift.relabel import format_shift
+
+    tag = "policy" if record.shift is None else format_shift(record.shift, record.scale)
+    return Path(out_dir) / "records" / f"{record.policy_index:02d}_{tag}.json"
+
+
+# -- the offline run --------------------------------------------------------------------
+SHIFT_VIA = ("relabel", "init")
+
+
+@dataclass(frozen=True, kw_only=True)
+class OfflineRunConfig:
+    """Everything ``offshift train`` needs: algorithm, data, the shift(s) and the Trainer's settings."""
+
+    algo: str
+    """Registry name of an offline algorithm (``bcq``, ``cql``)."""
+    dataset: str
+    """Dataset card name, Minari id or file path (see :func:`offshift.data.io.load`)."""
+    trainer: TrainerConfig
+    shifts: tuple[float, ...] = (0.0,)
+    """One member per shift b, trained side by side on the same minibatches (paired)."""
+    scale: float = 1.0
+    """Reward scale k in k·r + b."""
+    terminal_mode: str = "plain"
+    gamma: float | None = None
+    """Discount for the absorbing relabel and the init offset; None = the algorithm's own."""
+    shift_via: str = "relabel"
+    """``relabel``: rewards k·r+b in the buffer. ``init``: rewards k·r and Q offsets −b/(1−γ)."""
+    preset: str = "paper"
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    """Algorithm Config fields set on top of the preset."""
+    env_id: str | None = None
+    """Evaluation env; None = the dataset's ``env_id``."""
+    max_episode_steps: int | None = None
+    """Evaluation episode limit; None = the env's registered limit."""
+
+    def __post_init__(self) -> None:
+        from offshift.relabel import TERMINAL_MODES, check_shift_args
+
+        object.__setattr__(self, "shifts", tuple(float(b) for b in self.shifts))
+        if not self.shifts:
+            raise ConfigError("shifts must name at least one shift")
+        if self.terminal_mode not in TERMINAL_MODES:
+            raise ConfigError(f"terminal_mode must be one of {', '.join(TERMINAL_MODES)}, got '{self.terminal_mode}'")
+        for b in self.shifts:
+            check_shift_args(b, self.scale, "plain", None)  # gamma is checked once the algorithm's is known
+        if self.shift_via not in SHIFT_VIA:
+            raise ConfigError(f"shift_via must be one of {', '.join(SHIFT_VIA)}, got '{self.shift_via}'")
+        if self.shift_via == "init" and self.terminal_mode != "absorbing":
+            raise ConfigError(
+                "shift_via 'init' is the exact equivalent of a shift only with terminal_mode 'absorbing' "
+                "(a plain shift also changes terminal targets); pass --terminal-mode absorbing"
+            )
+        if self.gamma is not None and not 0.0 < self.gamma < 1.0:
+            raise ConfigError(f"gamma must be in (0, 1), got {self.gamma}")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ConfigError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+
+
+_DISCOUNT_FIELDS = ("discount", "gamma")
+
+
+def build_algo_config(module: Any, preset: str, overrides: Mapping[str, Any], gamma: float | None) -> tuple[Any, float]:
+    """``module.Config`` from a preset, overrides and an optional discount; returns (config, discount)."""
+    presets = getattr(module, "PRESETS", {})
+    if preset not in presets:
+        raise ConfigError(f"unknown preset '{preset}' for {module.__name__}; choose one of {', '.join(sorted(presets))}")
+    fields = {f.name for f in dataclasses.fields(module.Config)}
+    values = {**presets[preset], **dict(overrides)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise ConfigError(f"unknown {module.__name__}.Config field(s): {', '.join(unknown)}")
+    name = next((f for f in _DISCOUNT_FIELDS if f in fields), None)
+    if gamma is not None:
+        if name is None:
+            raise ConfigError(f"{module.__name__}.Config has no discount field to set gamma={gamma}")
+        if name in overrides and float(overrides[name]) != gamma:
+            raise ConfigError(f"gamma={gamma} disagrees with {name}={overrides[name]}")
+        values[name] = gamma
+    config = module.Config(**values)
+    discount = getattr(config, name) if name is not None else None
+    if discount is None:
+        raise ConfigError(f"{module.__name__}.Config has no discount field (one of {_DISCOUNT_FIELDS})")
+    return config, float(discount)
+
+
+def check_dataset_env(data: Any, env: Any, *, algo: str, where: str, atol: float = 1e-4) -> None:
+    """The dataset's spaces must be the env's: continuous actions, same shapes, actions within bounds."""
+    from gymnasium import spaces as gs
+
+    if np.issubdtype(data.actions.dtype, np.integer) or data.actions.ndim == 1:
+        raise ConfigError(
+            f"{where}: dataset has discrete actions (dtype {data.actions.dtype}, shape {data.actions.shape[1:]}); "
+            f"{algo} needs continuous (Box) actions"
+        )
+    if isinstance(env.action_space, gs.Discrete) or not isinstance(env.action_space, gs.Box):
+        raise ConfigError(f"{where}: env {env.spec.id if env.spec else env} has action space {env.action_space}; {algo} needs a Box")
+    env_obs, env_act = tuple(env.observation_space.shape), tuple(env.action_space.shape)
+    if tuple(data.observations.shape[1:]) != env_obs:
+        raise ConfigError(
+            f"{where}: observations have shape {tuple(data.observations.shape[1:])}, the env's are {env_obs}"
+        )
+    if tuple(data.actions.shape[1:]) != env_act:
+        raise ConfigError(f"{where}: actions have shape {tuple(data.actions.shape[1:])}, the env's are {env_act}")
+    if len(data):
+        lo, hi = data.actions.min(axis=0), data.actions.max(axis=0)
+        if np.any(lo < env.action_space.low - atol) or np.any(hi > env.action_space.high + atol):
+            raise ConfigError(
+                f"{where}: actions range over [{lo.min():.4g}, {hi.max():.4g}], outside the env's bounds "
+                f"[{env.action_space.low.min():.4g}, {env.action_space.high.max():.4g}]: wrong env for this dataset?"
+            )
+
+
+def train_offline(
+    run: OfflineRunConfig,
+    out_dir: str | os.PathLike[str],
+    *,
+    resume: bool = False,
+    progress: bool | None = None,
+    data: Any = None,
+    module: Any = None,
+    command: str | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> list[RunRecord]:
+    """Load → relabel into the buffer → train M members → one record per member (see module doc).
+
+    ``data`` (a :class:`Transitions`) skips loading ``run.dataset``; ``module`` replaces the
+    registry's algorithm module (tests, plug-ins).
+    """
+    from offshift.algos.registry import Spaces, algorithm_module
+    from offshift.buffer import reward_columns
+    from offshift.evaluate import make_env, reference_scores
+    from offshift.records import DatasetInfo, config_hash
+
+    module = module if module is not None else algorithm_module(run.algo, kind="offline")
+    algo_config, gamma = build_algo_config(module, run.preset, run.overrides, run.gamma)
+    device = resolve_device(run.trainer.device)
+    if data is None:
+        from offshift.data.io import load
+
+        data = load(run.dataset)
+    where = data.meta.source or run.dataset
+    env_id = run.env_id or data.meta.env_id
+    if not env_id:
+        raise ConfigError(f"{where}: dataset names no environment; pass --env")
+    env = make_env(env_id, max_episode_steps=run.max_episode_steps)
+    try:
+        check_dataset_env(data, env, algo=run.algo, where=where)
+        spaces = Spaces.from_gym(env.observation_space, env.action_space)
+    finally:
+        env.close()
+
+    M = len(run.shifts)
+    if run.shift_via == "relabel":
+        rewards = reward_columns(data, run.shifts, scale=run.scale, terminal_mode=run.terminal_mode, gamma=gamma)
+        init_offsets = None
+    else:  # absorbing mode: training on k·r+b from β ≡ training on k·r from β − b/(1−γ)
+        rewards = reward_columns(data, [0.0] * M, scale=run.scale, terminal_mode=run.terminal_mode, gamma=gamma)
+        init_offsets = torch.tensor([-b / (1.0 - gamma) for b in run.shifts], dtype=torch.float64)
+    trainer_cfg = run.trainer
+    buffer = Buffer.from_transitions(
+        data, rewards, device=device, seed=derive_seed(trainer_cfg.seed, BUFFER_SEED_STREAM)
+    )
+    agent = module.make(algo_config, spaces, members=M, seed=trainer_cfg.seed, device=device, init_offsets=init_offsets)
+    if agent.num_policies != M or agent.members != M:
+        raise ConfigError(f"{run.algo}: agent has {agent.members} members / {agent.num_policies} policies, expected {M}")
+
+    checksum = data.checksum()
+    algo_dict = dataclasses.asdict(algo_config)
+    base = {
+        "kind": "offline",
+        "algorithm": run.algo,
+        "algo_config": algo_dict,
+        "trainer": trainer_cfg.numbers_dict(),
+        "dataset_checksum": checksum,
+        "env_id": env_id,
+        "max_episode_steps": run.max_episode_steps,
+        "scale": run.scale,
+        "terminal_mode": run.terminal_mode,
+        "gamma": gamma,
+        "shift_via": run.shift_via,
+    }
+    base["trainer"].pop("device")
+    group_key = config_hash({**base, "shifts": list(run.shifts), "device": str(device)})
+    dataset_info = DatasetInfo(
+        dataset_id=data.meta.dataset_id,
+        source=data.meta.source or run.dataset,
+        checksum=checksum,
+        env_id=data.meta.env_id,
+        transitions=len(data),
+        episodes=data.num_episodes,
+    )
+    templates = [
+        RunRecord(
+            run_key=config_hash({**base, "shift": b}),
+            group_key=group_key,
+            algorithm=run.algo,
+            kind="offline",
+            env_id=env_id,
+            preset=run.preset,
+            algo_config=algo_dict,
+            dataset=dataset_info,
+            shift=b,
+            shifts=run.shifts,
+            scale=run.scale,
+            terminal_mode=run.terminal_mode,
+            gamma=gamma,
+            shift_via=run.shift_via,
+            seed=trainer_cfg.seed,
+            policy_index=m,
+            num_policies=M,
+            members=M,
+            command=command,
+            extra={"max_episode_steps": run.max_episode_steps, "overrides": dict(run.overrides)},
+        )
+        for m, b in enumerate(run.shifts)
+    ]
+    eval_spec = EvalSpec(env=env_id, max_episode_steps=run.max_episode_steps, references=reference_scores(env_id, data.meta))
+    trainer = Trainer(
+        agent,
+        buffer,
+        trainer_cfg,
+        eval_spec=eval_spec,
+        records=templates,
+        out_dir=out_dir,
+        checkpoint_key=group_key,
+        progress=progress,
+        on_step=on_step,
+    )
+    return trainer.run(resume=resume)
+
+
+def parse_shifts(text: str) -> tuple[float, ...]:
+    """``"0,1,8,-8"`` -> ``(0.0, 1.0, 8.0, -8.0)``; :class:`ConfigError` naming the bad item."""
+    items = [s.strip() for s in text.split(",")]
+    out = []
+    for s in items:
+        try:
+            v = float(s)
+        except ValueError:
+            raise ConfigError(f"--shifts: '{s}' is not a number (expected a comma-separated list like 0,1,8,-8)") from None
+        if not math.isfinite(v):
+            raise ConfigError(f"--shifts: '{s}' is not a finite number")
+        out.append(v)
+    return tuple(out)
+
+
+def iter_records(records: Iterable[RunRecord]) -> Iterable[dict[str, Any]]:
+    """Rows for a table: dataset, algorithm, shift, seed, normalized score, raw return, status."""
+    for r in records:
+        yield {
+            "dataset": (r.dataset.dataset_id or r.dataset.source) if r.dataset else r.env_id,
+            "algorithm": r.algorithm,
+            "shift": r.shift,
+            "terminal_mode": r.terminal_mode,
+            "seed": r.seed,
+            "normalized_score": r.final_score,
+            "return": r.final_return,
+            "status": r.status,
+        }

@@ -1,0 +1,155 @@
+"""evaluate: every episode counted once, raw returns, seeds recorded, references cited."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from offshift.data.transitions import DatasetMeta
+from offshift.errors import ConfigError
+from offshift.evaluate import (
+    D4RL_REFERENCES,
+    References,
+    d4rl_references,
+    episode_seeds,
+    evaluate,
+    reference_scores,
+)
+
+
+def cartpole_policy(obs: torch.Tensor) -> torch.Tensor:
+    """Policy 0 balances (lean-and-velocity rule), policy 1 always pushes left: elementwise, so
+    batched and single-env inference agree bit for bit."""
+    a = (obs[..., 2] + 0.5 * obs[..., 3] > 0).long()
+    a[1:] = 0
+    return a
+
+
+def pendulum_policy(obs: torch.Tensor) -> torch.Tensor:
+    """Policy p: torque -(p+1)*3*theta_dot (p>=1 saturates: exercises clipping to [-2, 2])."""
+    gains = torch.arange(1, obs.shape[0] + 1, dtype=obs.dtype).reshape(-1, 1, 1) * 3.0
+    return -gains * obs[..., 2:3]
+
+
+def single_env_returns(env_id, policy, num_policies, seeds, *, max_episode_steps=None, clip=None):
+    """The plain reference loop: one env, one episode at a time, one policy at a time."""
+    out = []
+    for p in range(num_policies):
+        rets, lens = [], []
+        for s in seeds:
+            env = gym.make(env_id, max_episode_steps=max_episode_steps)
+            obs, _ = env.reset(seed=s)
+            total, n = 0.0, 0
+            while True:
+                o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(1, 1, -1).expand(num_policies, 1, -1)
+                a = policy(o.clone())[p, 0].numpy()
+                if clip is not None:
+                    a = np.clip(a.astype(np.float32), *clip)
+                obs, r, term, trunc, _ = env.step(a if clip is not None else int(a))
+                total += r
+                n += 1
+                if term or trunc:
+                    break
+            rets.append(total)
+            lens.append(n)
+        out.append((rets, lens))
+    return out
+
+
+@pytest.mark.parametrize("max_envs", [1, 4, 64])
+def test_cartpole_matches_single_env_loop(max_envs):
+    res = evaluate(cartpole_policy, "CartPole-v1", num_policies=2, episodes=5, seed=3, max_envs=max_envs,
+                   max_episode_steps=120)
+    ref = single_env_returns("CartPole-v1", cartpole_policy, 2, res.seeds, max_episode_steps=120)
+    for p in range(2):
+        assert list(res.returns[p]) == ref[p][0]
+        assert list(res.lengths[p]) == ref[p][1]
+    assert res.seeds == episode_seeds(3, 5)
+    assert res.returns[0] == (120.0,) * 5  # truncated by the TimeLimit, every episode
+    assert max(res.lengths[1]) < 20  # always-left falls quickly (termination)
+    assert res.normalized_scores == (None, None)
+
+
+def test_pendulum_continuous_clipped_and_raw():
+    res = evaluate(pendulum_policy, "Pendulum-v1", num_policies=3, episodes=4, seed=11, max_envs=5,
+                   max_episode_steps=25)
+    ref = single_env_returns("Pendulum-v1", pendulum_policy, 3, res.seeds, max_episode_steps=25, clip=(-2.0, 2.0))
+    for p in range(3):
+        assert list(res.returns[p]) == ref[p][0]
+        assert res.lengths[p] == (25,) * 4
+    assert all(r < 0 for row in res.returns for r in row)  # Pendulum's rewards are all negative
+
+
+class CountingEnv(gym.Env):
+    """Episode length = 1 + seed % 5, reward 1 per step; the last step's reward is 10 (so a
+    missed or double-counted episode, or a counted autoreset step, changes the sums)."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    action_space = spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.length = 1 + (seed % 5 if seed is not None else 100)  # an unseeded reset would be long
+        self.t = 0
+        return np.array([self.length, 0], np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        done = self.t >= self.length
+        return np.array([self.length, self.t], np.float32), 10.0 if done else 1.0, done, False, {}
+
+
+@pytest.mark.parametrize("max_envs", [1, 2, 3, 7, 100])
+def test_every_episode_counted_once_under_autoreset(max_envs):
+    P, E = 2, 9
+    res = evaluate(lambda o: torch.zeros(o.shape[:2], dtype=torch.long), CountingEnv, num_policies=P,
+                   episodes=E, seed=5, max_envs=max_envs)
+    expect_len = [1 + s % 5 for s in res.seeds]
+    for p in range(P):
+        assert list(res.lengths[p]) == expect_len
+        assert list(res.returns[p]) == [float(n - 1) + 10.0 for n in expect_len]
+
+
+def test_act_fn_shape_is_checked():
+    with pytest.raises(ValueError, match="expected"):
+        evaluate(lambda o: torch.zeros(o.shape[0], dtype=torch.long), "CartPole-v1", num_policies=1, episodes=1)
+
+
+def test_unknown_env_is_a_config_error():
+    with pytest.raises(ConfigError, match="NoSuchEnv"):
+        evaluate(cartpole_policy, "NoSuchEnv-v0", episodes=1)
+
+
+def test_seeds_depend_on_run_seed_and_index_only():
+    a, b = episode_seeds(0, 5), episode_seeds(0, 8)
+    assert b[:5] == a and len(set(b)) == 8
+    assert episode_seeds(1, 5) != a
+
+
+def test_references_priority_and_formula():
+    assert d4rl_references("Pendulum-v1") is None
+    hop = d4rl_references("Hopper-v5")
+    assert (hop.min_score, hop.max_score) == D4RL_REFERENCES["hopper"] == (-20.272305, 3234.3)
+    assert "D4RL" in hop.source and "Hopper-v5" in hop.source
+    assert d4rl_references("Walker2d-v4").max_score == 4592.3
+    assert d4rl_references("HalfCheetah-v5").min_score == -280.178953
+    meta = DatasetMeta(dataset_id="mine/hopper-v0", ref_min_score=0.0, ref_max_score=200.0)
+    ref = reference_scores("Hopper-v5", meta)
+    assert (ref.min_score, ref.max_score) == (0.0, 200.0) and "mine/hopper-v0" in ref.source
+    assert reference_scores("Hopper-v5", DatasetMeta()) == hop
+    assert reference_scores("CartPole-v1", DatasetMeta()) is None
+    r = References(min_score=-20.0, max_score=180.0, source="x")
+    assert r.normalize(80.0) == pytest.approx(50.0)
+    with pytest.raises(ConfigError):
+        References(min_score=1.0, max_score=1.0, source="x")
+
+
+def test_normalized_score_uses_mean_raw_return():
+    ref = References(min_score=0.0, max_score=1000.0, source="test")
+    res = evaluate(cartpole_policy, "CartPole-v1", num_policies=2, episodes=3, seed=0, references=ref,
+                   max_episode_steps=50)
+    assert res.normalized_scores[0] == pytest.approx(100 * 50.0 / 1000.0)
+    assert res.normalized_scores[1] == pytest.approx(100 * np.mean(res.returns[1]) / 1000.0)

@@ -1,0 +1,132 @@
+"""Sweeps: expansion and keys, skip-if-done, resume after a killed worker, concurrency, Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from offshift.records import load_records
+from offshift.sweep import expand, load_spec, plan, run_key, sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "datasets" / "data" / "pendulum-random-10k.hdf5"
+
+
+def write_spec(path: Path, *, seeds=(0,), shifts=(0.0, 8.0), steps=20, checkpoint_every=10) -> Path:
+    path.write_text(
+        f"""
+name = "tiny"
+kind = "offline"
+datasets = ["{DATA}"]
+algorithms = ["bcq"]
+shifts = {list(shifts)}
+terminal_modes = ["plain"]
+seeds = {list(seeds)}
+preset = "small"
+[budget]
+steps = {steps}
+eval_every = {steps}
+eval_episodes = 1
+checkpoint_every = {checkpoint_every}
+"""
+    )
+    return path
+
+
+def numbers(results: Path) -> dict:
+    return {(r.shift, r.seed): r.numbers()["final"] for r in load_records([results / "runs"]) if r.status == "completed"}
+
+
+def test_expand_and_keys(tmp_path):
+    spec = load_spec(write_spec(tmp_path / "s.toml", seeds=(0, 1), shifts=(0.0, 1.0, 8.0)))
+    runs = expand(spec)
+    assert len(runs) == 6
+    keys = [run_key(r) for r in runs]
+    assert len(set(keys)) == 6
+    assert keys == [run_key(r) for r in expand(load_spec(tmp_path / "s.toml"))]  # stable
+    jobs, skipped = plan(spec, tmp_path / "res")
+    assert skipped == 0 and len(jobs) == 2  # one batched job per seed
+    assert sorted(len(j.run_keys) for j in jobs) == [3, 3]
+
+
+def test_bad_spec_is_a_config_error(tmp_path):
+    from offshift.errors import ConfigError
+
+    p = tmp_path / "bad.toml"
+    p.write_text('kind = "offline"\nseeds = [0]\ndatasets = ["x"]\nalgorithms = ["bcq"]\nbogus = 1\n[budget]\nsteps = 1\n')
+    with pytest.raises(ConfigError, match="bad.toml: unknown field 'bogus'"):
+        load_spec(p)
+
+
+def test_skip_done_and_added_seed(tmp_path):
+    res = tmp_path / "res"
+    spec = write_spec(tmp_path / "s.toml", seeds=(0,))
+    first = sweep(spec, res, progress=False)
+    assert first["completed"] == 1 and first["skipped"] == 0
+    again = sweep(spec, res, progress=False)
+    assert again["jobs"] == 0 and again["skipped"] == 2
+    write_spec(spec, seeds=(0, 1))
+    more = sweep(spec, res, progress=False)
+    assert more["skipped"] == 2 and more["jobs"] == 1 and more["completed"] == 1
+    write_spec(spec, seeds=(0, 1), shifts=(0.0, 8.0, -8.0))  # an added shift: only it runs, batched per seed
+    shift_added = sweep(spec, res, progress=False)
+    assert shift_added["skipped"] == 4 and shift_added["jobs"] == 2
+    assert all(len(r["job"]) == 16 for r in shift_added["results"])
+    recs = [r for r in load_records([res / "runs"]) if r.status == "completed"]
+    assert sorted((r.seed, r.shift) for r in recs) == sorted((s, b) for s in (0, 1) for b in (0.0, 8.0, -8.0))
+
+
+def _run_cli(spec: Path, res: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "offshift", "sweep", str(spec), "--results", str(res)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+
+
+def test_resume_after_killed_worker(tmp_path):
+    spec = write_spec(tmp_path / "s.toml", steps=300, checkpoint_every=50)
+    killed, clean = tmp_path / "killed", tmp_path / "clean"
+    proc = _run_cli(spec, killed)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(killed.glob("runs/*/checkpoints/step_*.pt")):
+        time.sleep(0.2)
+    assert list(killed.glob("runs/*/checkpoints/step_*.pt")), "no checkpoint appeared"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not list(killed.glob("index/*.idx"))  # nothing was marked done
+    resumed = sweep(spec, killed, progress=False)  # the stale lock of the killed process is taken over
+    assert resumed["completed"] == 1
+    sweep(spec, clean, progress=False)
+    assert numbers(killed) == numbers(clean) and len(numbers(clean)) == 2
+
+
+def test_concurrent_sweeps_share_a_folder(tmp_path):
+    spec = write_spec(tmp_path / "s.toml", seeds=(0, 1, 2), steps=40)
+    res = tmp_path / "res"
+    a, b = _run_cli(spec, res), _run_cli(spec, res)
+    outs = [p.communicate(timeout=300) for p in (a, b)]
+    assert a.returncode == 0 and b.returncode == 0, outs
+    trained = sum(int(o.split(" completed")[0].split()[-1]) for o, _ in outs)
+    assert trained == 3  # every job trained exactly once between the two sweeps
+    idx = [json.loads(p.read_text()) for p in (res / "index").glob("*.idx")]
+    assert len(idx) == 6 and {i["status"] for i in idx} == {"completed"}
+    for log in res.glob("runs/*/log.csv"):
+        steps = [line.split(",")[0] for line in log.read_text().splitlines()[1:]]
+        assert len(steps) == len(set(steps))  # no job's log was written by two processes
+
+
+def test_ray_executor_matches_local(tmp_path):
+    pytest.importorskip("ray")
+    spec = write_spec(tmp_path / "s.toml", seeds=(0, 1), steps=20)
+    local, ray_res = tmp_path / "local", tmp_path / "ray"
+    sweep(spec, local, progress=False)
+    out = sweep(spec, ray_res, executor="ray", progress=False)
+    assert out["completed"] == 2
+    assert numbers(local) == numbers(ray_res) and len(numbers(local)) == 4
