@@ -27,6 +27,22 @@ def test_every_card_loads_and_validates():
     assert all(c.ref_max_score is not None and "D4RL" in c.ref_source for c in mujoco)
 
 
+def test_every_card_policy_loads_and_says_how_it_was_trained():
+    """Each behaviour policy a card names is a loadable .npz for its env, with [policy_info] beside it."""
+    import gymnasium as gym
+
+    for c in list_cards():
+        for part in c.parts:
+            path = c.policy_path_of(part.policy)
+            if path is None:
+                continue
+            assert path.is_file(), f"{c.name}: {path} missing"
+            NpzActor(path, gym.make(c.env_id).action_space)
+            assert part.policy_info is not None, f"{c.name}: policy {part.policy} has no [policy_info]"
+        if c.source == "replay":
+            assert c.train_command and (c.shipped_path is None or c.shipped_path.is_file()), c.name
+
+
 def test_shipped_files_match_their_cards():
     shipped = [c for c in list_cards() if c.shipped]
     assert {c.name for c in shipped} >= {"hopper-random-10k", "walker2d-random-10k", "halfcheetah-random-10k"}

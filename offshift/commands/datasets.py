@@ -37,6 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pb.add_argument("--force", action="store_true", help="rebuild even if the dataset exists")
     pb.add_argument("--d4rl", metavar="PATH", default=None,
                     help="also write the data as a (gzip-compressed) D4RL .hdf5 file, e.g. a shipped file")
+    pb.add_argument("--checkpoint", metavar="PT", default=None,
+                    help="replay cards: read the buffer from this checkpoint instead of the card's run_checkpoint")
     pb.add_argument("--no-progress", action="store_true", help="no progress bar")
     pb.set_defaults(func=run_build)
 
@@ -68,8 +70,9 @@ def run_list(args: argparse.Namespace) -> int:
     for c in cards:
         built = (root / c.dataset_id / "data").is_dir()
         shipped = c.shipped_path is not None and c.shipped_path.is_file()
-        card_rows.append({"name": c.name, "dataset_id": c.dataset_id, "env_id": c.env_id, "policy": c.policy,
-                          "transitions": c.transitions, "built": built, "shipped": str(c.shipped) if shipped else None})
+        card_rows.append({"name": c.name, "dataset_id": c.dataset_id, "env_id": c.env_id, "policy": c.policy_label,
+                          "transitions": c.transitions, "built": built, "shipped": str(c.shipped) if shipped else None,
+                          "policy_info": _policy_infos(c)})
     if args.json:
         out = {
             "minari_root": str(root),
@@ -88,11 +91,20 @@ def run_list(args: argparse.Namespace) -> int:
     print(f"\nDataset cards ({datasets_dir()}):")
     if not card_rows:
         print("  (none)")
-    _table(["card", "dataset id", "env", "policy", "transitions", "status"],
-           [[r["name"], r["dataset_id"], r["env_id"], r["policy"], _count(r["transitions"]),
+    _table(["card", "dataset id", "env", "policy", "policy return", "transitions", "status"],
+           [[r["name"], r["dataset_id"], r["env_id"], r["policy"],
+             " / ".join(f"{i['mean_return']:.6g}" for i in r["policy_info"]) or "-", _count(r["transitions"]),
              "built" if r["built"] else f"shipped: {r['shipped']}" if r["shipped"] else "not built"]
             for r in card_rows])
     return 0
+
+
+def _policy_infos(card: Any) -> list[dict[str, Any]]:
+    """Each part's ``[policy_info]`` as a dict (``datasets list --json``)."""
+    import dataclasses
+
+    infos = [card.policy_info] if card.source == "replay" else [p.policy_info for p in card.parts]
+    return [dataclasses.asdict(i) for i in infos if i is not None]
 
 
 def _count(n: Any) -> str:
@@ -112,10 +124,15 @@ def _table(header: list[str], rows: list[list[str]]) -> None:
 
 def run_info(args: argparse.Namespace) -> int:
     from offshift.data import io
+    from offshift.data.cards import get_card
 
+    resolved = io.resolve(args.target)
+    card = get_card(resolved.card) if resolved.card else None
     data = io.load(args.target, allow_nonfinite=args.allow_nonfinite)
     s = data.summary()
     if args.json:
+        if card is not None:
+            s = {**s, "card": card.name, "policy_info": _policy_infos(card)}
         print(json.dumps(s, indent=2, default=str))
         return 0
     lines = [
@@ -134,6 +151,9 @@ def run_info(args: argparse.Namespace) -> int:
     ]
     if data.extras:
         lines.append(f"extras      {', '.join(sorted(data.extras))}")
+    if card is not None:
+        lines.append(f"card        {card.path}")
+        lines += [f"  {line}" for line in card.policy_lines()]
     if s["provenance"]:
         lines.append("provenance")
         for i, step in enumerate(s["provenance"]):
@@ -159,7 +179,7 @@ def run_build(args: argparse.Namespace) -> int:
 
     card = get_card(args.name)
     path, data = build(card, force=args.force, progress=not args.no_progress and sys.stderr.isatty(),
-                       d4rl_path=args.d4rl)
+                       d4rl_path=args.d4rl, checkpoint=args.checkpoint)
     print(f"built {card.dataset_id} at {path}: {len(data)} transitions, {data.num_episodes} episodes, "
           f"checksum {data.checksum()}")
     if card.checksum is None:
