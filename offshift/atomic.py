@@ -19,6 +19,8 @@ def atomic_path(dest: str | os.PathLike[str], *, overwrite: bool = False, is_dir
     ``overwrite`` an existing ``dest`` is replaced only after the new one is complete.
     """
     dest = Path(dest)
+    if not is_dir and dest.is_dir():  # overwrite replaces a file, never a folder and all it holds
+        raise IsADirectoryError(f"{dest} is a folder; refusing to replace it with a file")
     parent = dest.parent
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=parent))

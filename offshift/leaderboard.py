@@ -152,6 +152,8 @@ def _is_baseline(label: str) -> bool:
 
 def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS) -> tuple[list[Row], list[RunRecord]]:
     """Aggregate completed records into rows; also return the records left out (not completed)."""
+    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
+        raise LeaderboardError(f"--reps (bootstrap replicates) must be an integer >= 1, got {reps!r}")
     cells: dict[RowKey, list[RunRecord]] = defaultdict(list)
     skipped: list[RunRecord] = []
     for rec in records:
@@ -283,6 +285,8 @@ def write_leaderboard(
     if not rows:
         raise LeaderboardError(f"none of the {len(records)} run records is a completed run")
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise LeaderboardError(f"{out_dir}: not a folder (--out names the folder to write the leaderboard in)")
     out_dir.mkdir(parents=True, exist_ok=True)
     commits = sorted({(r.code.commit or "unknown")[:12] + ("+dirty" if r.code.dirty else "") for r in records if r.code})
     seeds = sorted({r.seed for r in records})
@@ -390,7 +394,12 @@ def read_reference(ref_dir: str | Path) -> dict[RowKey, dict[str, str]]:
     if missing:
         raise LeaderboardError(f"{path}: field '{missing[0]}' missing from the header")
     out = {}
-    for line in reader:
+    for n, line in enumerate(reader, start=2):
+        for name in ("mean_lo", "mean_hi"):
+            try:
+                float(line[name])
+            except (TypeError, ValueError):
+                raise LeaderboardError(f"{path}: line {n}: {name} must be a number, got {line[name]!r}") from None
         out[RowKey(line["task"], line["algorithm"], line["preset"], line["terminal_mode"], line["shift"])] = line
     return out
 
@@ -426,7 +435,7 @@ def check(records: Sequence[RunRecord], ref_dir: str | Path) -> list[CheckResult
             results.append(CheckResult(row.key, "new", row.mean[0], None, None))
             continue
         lo, hi = float(line["mean_lo"]), float(line["mean_hi"])
-        v = row.mean[0]
+        v = _r(row.mean[0])  # at the CSV's precision: a row equal to its own reference is "ok"
         status = "regressed" if v < lo else ("improved" if v > hi else "ok")
         results.append(CheckResult(row.key, status, v, lo, hi))
     for key in ref:

@@ -19,6 +19,11 @@ import torch
 from torch import nn
 
 
+def stream_seed(seed: int, stream: int, member: int = 0) -> int:
+    """The integer a generator is seeded with for one use (``stream``) of the run seed and one member."""
+    return int(seed) * 1_000_003 + stream * 7_919 + member
+
+
 def member_generators(seed: int, members: int, *, shared: bool, stream: int = 0) -> list[torch.Generator]:
     """One CPU generator per member. ``shared``: all seeded alike (identical members).
 
@@ -27,8 +32,7 @@ def member_generators(seed: int, members: int, *, shared: bool, stream: int = 0)
     gens = []
     for m in range(members):
         g = torch.Generator()
-        member_key = 0 if shared else m
-        g.manual_seed(int(seed) * 1_000_003 + stream * 7_919 + member_key)
+        g.manual_seed(stream_seed(seed, stream, 0 if shared else m))
         gens.append(g)
     return gens
 

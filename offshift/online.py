@@ -308,6 +308,13 @@ class OnlineRunConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.steps, int) or self.steps < 1:
             raise ConfigError(f"steps must be an integer >= 1, got {self.steps!r}")
+        # Checked here, in env steps: trainer_config() divides by train_frequency and clamps to
+        # >= 1, which would turn a negative rate into "every step" and a bad seed into a traceback.
+        for name, minimum in (("seed", 0), ("eval_every", 0), ("checkpoint_every", 0), ("log_every", 1),
+                              ("eval_episodes", 1), ("keep_checkpoints", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+                raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
         if self.buffer_size is not None and self.buffer_size < 1:
             raise ConfigError(f"buffer_size must be >= 1, got {self.buffer_size}")
 

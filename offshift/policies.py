@@ -48,10 +48,12 @@ def export_actor(checkpoint: str | os.PathLike[str], out: str | os.PathLike[str]
     """Write member ``head`` of the checkpoint's actor as a relu/tanh ``.npz`` actor (atomically)."""
     from offshift.data.generate import save_actor_npz
 
-    layers = actor_layers(checkpoint, head=head)
     out = Path(out)
+    if out.is_dir():  # --force replaces a file, never a folder and everything in it
+        raise ConfigError(f"{out} is a folder; --out names the .npz file to write")
     if out.exists() and not force:
         raise ConfigError(f"{out} already exists; pass --force to replace it")
+    layers = actor_layers(checkpoint, head=head)
     with atomic_path(out, overwrite=force) as tmp:
         save_actor_npz(tmp, layers, activation="relu")
     return layers

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import socket
 import sys
@@ -49,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
-from offshift.atomic import write_json_atomic
+from offshift.atomic import write_json_atomic, write_text_atomic
 from offshift.errors import ConfigError
 from offshift.records import config_hash
 
@@ -70,6 +71,16 @@ class Arm:
     label: str
     algo: str
     overrides: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from offshift.algos.registry import ONLINE
+
+        if not isinstance(self.label, str) or not self.label:
+            raise ConfigError(f"arms: label must be a non-empty string, got {self.label!r}")
+        if self.algo not in ONLINE:
+            raise ConfigError(f"arms: algo must be one of {', '.join(ONLINE)}, got {self.algo!r}")
+        if not isinstance(self.overrides, Mapping):
+            raise ConfigError(f"arms: overrides of '{self.label}' must be a table, got {self.overrides!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +115,54 @@ class SweepSpec:
             raise ConfigError("an offline spec needs datasets and algorithms")
         if self.kind == "online" and (not self.envs or not self.arms):
             raise ConfigError("an online spec needs envs and arms")
+        self._check_values()
+
+    def _check_values(self) -> None:
+        """Every value of the right type and range, so that a bad spec fails here, not in each job."""
+        from offshift.algos.registry import OFFLINE
+        from offshift.relabel import TERMINAL_MODES
+
+        def number(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        def count(v: Any, minimum: int) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool) and v >= minimum
+
+        lists: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
+            ("seeds", lambda v: count(v, 0), "integers >= 0"),
+            ("datasets", lambda v: isinstance(v, str) and bool(v), "names"),
+            ("envs", lambda v: isinstance(v, str) and bool(v), "env ids"),
+            ("algorithms", lambda v: v in OFFLINE, f"offline algorithms ({', '.join(OFFLINE)})"),
+            ("shifts", number, "finite numbers"),
+            ("scales", lambda v: number(v) and v > 0, "finite numbers > 0"),
+            ("terminal_modes", lambda v: v in TERMINAL_MODES, f"terminal modes ({', '.join(TERMINAL_MODES)})"),
+        )
+        for name, ok, what in lists:
+            values = getattr(self, name)
+            if not isinstance(values, tuple) or not all(ok(v) for v in values):
+                raise ConfigError(f"{name} must be a list of {what}, got {_shown(values)}")
+        for name in ("name", "preset", "device"):
+            if not isinstance(getattr(self, name), str):
+                raise ConfigError(f"{name} must be a string, got {getattr(self, name)!r}")
+        if self.gamma is not None and not (number(self.gamma) and 0.0 < self.gamma < 1.0):
+            raise ConfigError(f"gamma must be a number in (0, 1), got {self.gamma!r}")
+        for name, value in self.budget.items():
+            if not count(value, 1 if name in ("steps", "eval_episodes") else 0):
+                raise ConfigError(f"budget.{name} must be an integer >= {1 if name in ('steps', 'eval_episodes') else 0}, "
+                                  f"got {value!r}")
+        if not all(isinstance(v, Mapping) for v in self.overrides.values()):
+            raise ConfigError("overrides must hold one table per algorithm, e.g. [overrides.bcq] batch_size = 100")
+
+
+def _shown(values: Any) -> str:
+    return repr(list(values)) if isinstance(values, tuple) else repr(values)
+
+
+# Fields that only one kind of spec reads: given to the other kind they would be ignored.
+_KIND_ONLY = {
+    "offline": ("datasets", "algorithms", "shifts", "terminal_modes", "scales", "gamma"),
+    "online": ("envs", "arms"),
+}
 
 
 def load_spec(path: str | os.PathLike[str]) -> SweepSpec:
@@ -118,11 +177,25 @@ def load_spec(path: str | os.PathLike[str]) -> SweepSpec:
     unknown = sorted(set(raw) - fields)
     if unknown:
         raise ConfigError(f"{path}: unknown field '{unknown[0]}' (allowed: {', '.join(sorted(fields))})")
+    for kind, names in _KIND_ONLY.items():
+        other = next(k for k in KINDS if k != kind)
+        given = [n for n in names if n in raw]
+        if raw.get("kind") == other and given:
+            raise ConfigError(f"{path}: '{given[0]}' applies to {kind} specs; this spec is kind = '{other}'")
+    if not isinstance(raw.get("budget", {}), dict):
+        raise ConfigError(f"{path}: budget must be a table ([budget] steps = ...), got {raw['budget']!r}")
+    if not isinstance(raw.get("overrides", {}), dict):
+        raise ConfigError(f"{path}: overrides must be a table ([overrides.ALGO] ...), got {raw['overrides']!r}")
     try:
-        arms = tuple(Arm(**a) for a in raw.pop("arms", ()))
+        arms_raw = raw.pop("arms", [])
+        if not isinstance(arms_raw, list) or not all(isinstance(a, dict) for a in arms_raw):
+            raise ConfigError(f"arms must be a list of tables ([[arms]] label = ..., algo = ...), got {arms_raw!r}")
+        arms = tuple(Arm(**a) for a in arms_raw)
         tuple_fields = ("seeds", "datasets", "algorithms", "shifts", "terminal_modes", "scales", "envs")
         for name in tuple_fields:
             if name in raw:
+                if not isinstance(raw[name], list):
+                    raise ConfigError(f"{name} must be a list, e.g. {name} = [...], got {raw[name]!r}")
                 raw[name] = tuple(raw[name])
         raw.setdefault("name", path.stem)
         return SweepSpec(arms=arms, **raw)
@@ -151,7 +224,9 @@ class Job:
     def describe(self) -> str:
         p = self.params
         where = p.get("dataset") or p.get("env_id")
-        return f"{p['algo']} {where} seed={p['seed'] if 'seed' in p else p['trainer']['seed']} {','.join(self.labels)}"
+        seed = p["seed"] if "seed" in p else p["trainer"]["seed"]
+        mode = f" mode={p['terminal_mode']}" if "terminal_mode" in p else ""
+        return f"{p['algo']} {where}{mode} seed={seed} {','.join(self.labels)}"
 
 
 def run_key(single: Mapping[str, Any]) -> str:
@@ -357,8 +432,7 @@ def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, comman
             for key in job.run_keys:
                 write_json_atomic(index / f"{key}.idx", {"status": "failed", "record": str(Path("runs") / job.key),
                                                           "labels": list(job.labels), "error": msg})
-            (out / "error.txt").parent.mkdir(parents=True, exist_ok=True)
-            (out / "error.txt").write_text(traceback.format_exc())
+            write_text_atomic(out / "error.txt", traceback.format_exc())
             return {"job": job.key, "status": "failed", "error": msg}
     finally:
         lock.release()
@@ -386,15 +460,25 @@ def _batch_size(algo: str, preset: str, overrides: Mapping[str, Any]) -> int:
 
 
 # -- executors --------------------------------------------------------------------------
-def threads_per_worker(workers: int) -> int:
-    """Split this machine's cores evenly (at least one thread each)."""
-    return max(1, (os.cpu_count() or 1) // max(1, workers))
+def threads_per_worker(workers: int, threads: int | None = None) -> int:
+    """Torch threads per job: ``threads`` when given, else 1.
+
+    One thread is the default because the offline and online nets here are small: measured
+    on two cores, BCQ (small preset) ran several times slower with two threads than with
+    one as soon as anything else used the machine. Fill the cores with ``--workers``.
+    """
+    if threads is not None:
+        if threads < 1:
+            raise ConfigError(f"threads must be >= 1, got {threads}")
+        return threads
+    return 1
 
 
-def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, command: str | None = None,
+def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: int | None = None,
+              command: str | None = None,
               on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Run jobs in ``workers`` local processes (in this process when ``workers == 1``)."""
-    threads = threads_per_worker(workers)
+    threads = threads_per_worker(workers, threads)
     out: list[dict[str, Any]] = []
     if workers <= 1:
         for job in jobs:
@@ -454,7 +538,7 @@ def run_ray(jobs: Sequence[Job], results: str, *, address: str | None = None, th
 
 
 def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *, workers: int = 1,
-          executor: str = "local", address: str | None = None, command: str | None = None,
+          threads: int | None = None, executor: str = "local", address: str | None = None, command: str | None = None,
           progress: bool | None = None, dry_run: bool = False) -> dict[str, Any]:
     """Plan and run a sweep; return counts of runs done/skipped/failed and the jobs' results."""
     spec = load_spec(spec_path)
@@ -480,9 +564,9 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
 
     try:
         if executor == "local":
-            res = run_local(jobs, results, workers=workers, command=command, on_result=on_result)
+            res = run_local(jobs, results, workers=workers, threads=threads, command=command, on_result=on_result)
         elif executor == "ray":
-            res = run_ray(jobs, results, address=address, threads=threads_per_worker(workers), command=command,
+            res = run_ray(jobs, results, address=address, threads=threads_per_worker(workers, threads), command=command,
                           on_result=on_result)
         else:
             raise ConfigError(f"executor must be 'local' or 'ray', got '{executor}'")

@@ -87,3 +87,21 @@ def roundtrip(state: dict[str, Any]) -> dict[str, Any]:
     torch.save(state, f)
     f.seek(0)
     return torch.load(f, weights_only=True)
+
+
+def run_updates(agent: Any, buf: Buffer, n: int) -> None:
+    """``n`` updates on minibatches of the agent's configured size."""
+    for _ in range(n):
+        agent.update(buf.sample(agent.config.batch_size))
+
+
+def assert_same_seed_is_bitwise_deterministic(mod: Any) -> None:
+    """Same seed -> bit-identical state after 20 updates; another seed -> a different one."""
+    data = random_transitions()
+    states = []
+    for seed in (5, 5, 6):
+        agent = mod.make(tiny_config(mod), SPACES, members=2, seed=seed)
+        run_updates(agent, buffer_for(data, [0.0, 1.0], seed=1), 20)
+        states.append(snapshot(agent))
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    assert not all(torch.equal(states[0][k], states[2][k]) for k in states[0])

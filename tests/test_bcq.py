@@ -14,6 +14,7 @@ from offshift.errors import ConfigError
 from offshift.nets import VectorizedMLP
 
 from offline_utils import SPACES, buffer_for, network_params, random_transitions, roundtrip, snapshot, tiny_config
+from offline_utils import assert_same_seed_is_bitwise_deterministic, run_updates
 
 
 def test_defaults_are_the_authors():
@@ -94,27 +95,15 @@ def test_one_update_changes_every_parameter_and_metrics_are_finite():
         assert not v.requires_grad, k
 
 
-def _run(agent, buf, n):
-    for _ in range(n):
-        agent.update(buf.sample(agent.config.batch_size))
-
-
 def test_same_seed_is_bitwise_deterministic():
-    data = random_transitions()
-    states = []
-    for seed in (5, 5, 6):
-        agent = bcq.make(tiny_config(bcq), SPACES, members=2, seed=seed)
-        _run(agent, buffer_for(data, [0.0, 1.0], seed=1), 20)
-        states.append(snapshot(agent))
-    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
-    assert not all(torch.equal(states[0][k], states[2][k]) for k in states[0])
+    assert_same_seed_is_bitwise_deterministic(bcq)
 
 
 def test_resume_is_bit_exact():
     data = random_transitions()
     a = bcq.make(tiny_config(bcq), SPACES, members=2, seed=0)
     buf_a = buffer_for(data, [0.0, 1.0], seed=3)
-    _run(a, buf_a, 10)
+    run_updates(a, buf_a, 10)
     state = roundtrip(a.state_dict())
     buf_state = buf_a.state_dict(include_data=False)
 
@@ -122,8 +111,8 @@ def test_resume_is_bit_exact():
     b.load_state_dict(state)
     buf_b = buffer_for(data, [0.0, 1.0], seed=0)
     buf_b.load_state_dict(buf_state)
-    _run(a, buf_a, 10)
-    _run(b, buf_b, 10)
+    run_updates(a, buf_a, 10)
+    run_updates(b, buf_b, 10)
     sa, sb = snapshot(a), snapshot(b)
     assert sa.keys() == sb.keys()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
@@ -140,7 +129,7 @@ def test_load_rejects_other_algorithm_or_member_count():
 def test_act_returns_the_q1_argmax_among_perturbed_candidates():
     cfg = tiny_config(bcq, num_eval_actions=6)
     agent = bcq.make(cfg, SPACES, members=2, seed=0)
-    _run(agent, buffer_for(random_transitions(), [0.0, 1.0]), 5)
+    run_updates(agent, buffer_for(random_transitions(), [0.0, 1.0]), 5)
     obs = torch.randn(2, 4, 3)
     g_state = agent.act_generator.get_state()
     actions = agent.act(obs)
@@ -174,7 +163,7 @@ def test_compiled_update_matches_eager():
     data = random_transitions()
     agents = [bcq.make(tiny_config(bcq, compile=flag), SPACES, members=2, seed=0) for flag in (False, True)]
     for agent in agents:
-        _run(agent, buffer_for(data, [0.0, 1.0], seed=2), 5)
+        run_updates(agent, buffer_for(data, [0.0, 1.0], seed=2), 5)
     pa, pb = network_params(agents[0]), network_params(agents[1])
     for k in pa:
         torch.testing.assert_close(pa[k], pb[k], rtol=1e-4, atol=1e-5)

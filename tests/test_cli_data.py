@@ -13,13 +13,8 @@ import numpy as np
 import pytest
 
 from _data_helpers import file_hash, tree_listing, write_d4rl
+from cli_helpers import assert_one_line_error, run_cli
 from offshift.cli import main
-
-
-def _run(argv, capsys):
-    code = main(argv)
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def _bad_file(kind, tmp_path):
@@ -62,7 +57,7 @@ def test_bad_source_files(kind, tmp_path, capsys):
     before = file_hash(src) if src.exists() else None
     out_dir = tmp_path / "out"
     out_dir.mkdir()
-    code, out, err = _run(["relabel", str(src), "--shift", "1", "--out", str(out_dir / "x.hdf5")], capsys)
+    code, out, err = run_cli(["relabel", str(src), "--shift", "1", "--out", str(out_dir / "x.hdf5")], capsys)
     assert code == 2
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert match in err and str(src.name) in err
@@ -71,13 +66,13 @@ def test_bad_source_files(kind, tmp_path, capsys):
         assert file_hash(src) == before  # the source is untouched
     assert sorted(p.name for p in src.parent.iterdir()) == ([src.name] if before else [])
     # `datasets info` reports the same problem
-    code, _, err = _run(["datasets", "info", str(src)], capsys)
+    code, _, err = run_cli(["datasets", "info", str(src)], capsys)
     assert code == 2 and match in err and err.count("\n") == 1
 
 
 def test_allow_nonfinite_accepts_nan(tmp_path, capsys):
     src, _ = _bad_file("nan reward", tmp_path)
-    code, out, err = _run(["relabel", str(src), "--shift", "1", "--out", str(tmp_path / "ok.hdf5"), "--allow-nonfinite"], capsys)
+    code, out, err = run_cli(["relabel", str(src), "--shift", "1", "--out", str(tmp_path / "ok.hdf5"), "--allow-nonfinite"], capsys)
     assert code == 0, err
     import offshift.data as od
 
@@ -86,7 +81,7 @@ def test_allow_nonfinite_accepts_nan(tmp_path, capsys):
 
 
 def test_unknown_minari_id(tmp_path, capsys, minari_root):
-    code, out, err = _run(["relabel", "nobody/unknown-v0", "--shift", "1"], capsys)
+    code, out, err = run_cli(["relabel", "nobody/unknown-v0", "--shift", "1"], capsys)
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
     assert "not in the local Minari root" in err and "offshift datasets build" in err
     assert tree_listing(minari_root) == []
@@ -115,7 +110,7 @@ def test_bad_arguments(extra, match, tmp_path, capsys):
         err = capsys.readouterr().err
         assert match in err and "Traceback" not in err
     else:
-        code, _, err = _run(argv, capsys)
+        code, _, err = run_cli(argv, capsys)
         assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
         assert (match or "needs gamma in (0, 1)") in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.hdf5"]
@@ -129,7 +124,7 @@ def test_unwritable_dest(where, tmp_path, capsys):
     blocker = tmp_path / "blocker"
     blocker.write_text("a file, not a folder")
     dest = blocker / "x.hdf5" if where == "under a file" else blocker / "sub" / "x.hdf5"
-    code, _, err = _run(["relabel", str(src), "--shift", "1", "--out", str(dest)], capsys)
+    code, _, err = run_cli(["relabel", str(src), "--shift", "1", "--out", str(dest)], capsys)
     assert code == 2 and err.count("\n") == 1 and "cannot write" in err and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker", "d.hdf5"]
 
@@ -140,14 +135,14 @@ def test_unwritable_minari_root(tmp_path, capsys, monkeypatch):
     blocker = tmp_path / "root-is-a-file"
     blocker.write_text("x")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(blocker))
-    code, _, err = _run(["relabel", str(src), "--shift", "1", "--out", "tests/x-v0"], capsys)
+    code, _, err = run_cli(["relabel", str(src), "--shift", "1", "--out", "tests/x-v0"], capsys)
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
 
 
 def test_bad_dest_id(tmp_path, capsys):
     src = tmp_path / "d.hdf5"
     write_d4rl(src)
-    code, _, err = _run(["relabel", str(src), "--shift", "1", "--out", "no-version-suffix"], capsys)
+    code, _, err = run_cli(["relabel", str(src), "--shift", "1", "--out", "no-version-suffix"], capsys)
     assert code == 2 and "not a valid Minari dataset id" in err
 
 
@@ -163,10 +158,10 @@ def test_datasets_list(capsys, minari_root):
     from _data_helpers import make_minari
 
     make_minari("tests/listed-v0", "hdf5")
-    code, out, _ = _run(["datasets", "list"], capsys)
+    code, out, _ = run_cli(["datasets", "list"], capsys)
     assert code == 0
     assert "tests/listed-v0" in out and "hopper-random-10k" in out and "shipped" in out and "not built" in out
-    code, out, _ = _run(["datasets", "list", "--json"], capsys)
+    code, out, _ = run_cli(["datasets", "list", "--json"], capsys)
     data = json.loads(out)
     assert [d["dataset_id"] for d in data["local"]] == ["tests/listed-v0"]
     cards = {c["name"]: c for c in data["cards"]}
@@ -174,12 +169,12 @@ def test_datasets_list(capsys, minari_root):
 
 
 def test_datasets_info(capsys):
-    code, out, _ = _run(["datasets", "info", "hopper-random-10k"], capsys)
+    code, out, _ = run_cli(["datasets", "info", "hopper-random-10k"], capsys)
     assert code == 0
     for word in ("offshift/hopper-random-10k-v0", "10000 transitions", "terminations", "ep. return", "rewards",
                  "reference", "D4RL", "provenance", "generate"):
         assert word in out, word
-    code, out, _ = _run(["datasets", "info", "hopper-random-10k", "--json"], capsys)
+    code, out, _ = run_cli(["datasets", "info", "hopper-random-10k", "--json"], capsys)
     s = json.loads(out)
     assert s["transitions"] == 10000 and s["episodes"] > 100 and s["checksum"].startswith("sha256:")
 
@@ -189,15 +184,31 @@ def test_datasets_build(tmp_path, capsys, monkeypatch, minari_root):
     cards.mkdir()
     (cards / "tiny.toml").write_text('dataset_id = "offshift/tiny-v0"\nenv_id = "Pendulum-v1"\ntransitions = 30\n')
     monkeypatch.setenv("OFFSHIFT_DATASETS_DIR", str(cards))
-    code, out, err = _run(["datasets", "build", "tiny", "--no-progress"], capsys)
+    code, out, err = run_cli(["datasets", "build", "tiny", "--no-progress"], capsys)
     assert code == 0, err
     assert "built offshift/tiny-v0" in out and "has no checksum" in out
     import minari
 
     assert minari.load_dataset("offshift/tiny-v0").total_steps == 30
-    code, _, err = _run(["datasets", "build", "tiny"], capsys)
+    code, _, err = run_cli(["datasets", "build", "tiny"], capsys)
     assert code == 2 and "already exists" in err
-    code, _, _ = _run(["datasets", "build", "tiny", "--force", "--no-progress"], capsys)
+    code, _, _ = run_cli(["datasets", "build", "tiny", "--force", "--no-progress"], capsys)
     assert code == 0
-    code, _, err = _run(["datasets", "build", "nope"], capsys)
+    code, _, err = run_cli(["datasets", "build", "nope"], capsys)
     assert code == 2 and "no dataset card named 'nope'" in err
+
+
+def test_export_policy_never_replaces_a_folder(tmp_path, capsys):
+    """``--out DIR --force`` must not delete DIR to put a file in its place."""
+    import torch
+
+    ckpt = tmp_path / "step_000000001.pt"
+    torch.save({"agent": {"actor": {"layers.0.weight": torch.zeros(1, 3, 2), "layers.0.bias": torch.zeros(1, 1, 2)}}}, ckpt)
+    folder = tmp_path / "keep"
+    folder.mkdir()
+    (folder / "precious.txt").write_text("x")
+    code, _, err = run_cli(["datasets", "export-policy", str(ckpt), "--out", str(folder), "--force"], capsys)
+    assert_one_line_error(code, err, "datasets", "folder")
+    assert (folder / "precious.txt").read_text() == "x"
+    code, out, err = run_cli(["datasets", "export-policy", str(ckpt), "--out", str(tmp_path / "a.npz")], capsys)
+    assert code == 0 and (tmp_path / "a.npz").is_file(), err

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from offshift.cli import main
+from cli_helpers import assert_one_line_error, run_cli
 from offshift.records import RunRecord, load_records
 
 TINY_BCQ = ["--set", "actor_hidden=[16,16]", "--set", "critic_hidden=[16,16]", "--set", "vae_hidden=[16,16]",
@@ -19,28 +19,21 @@ TINY_BCQ = ["--set", "actor_hidden=[16,16]", "--set", "critic_hidden=[16,16]", "
 
 def write_d4rl_hdf5(path, *, episodes=3, length=20, discrete=False, act_scale=1.0, seed=0):
     """A tiny D4RL-layout file (observations, actions, rewards, terminals, timeouts, next_observations)
-    of random Pendulum-v1 transitions."""
-    import gymnasium as gym
+    of random Pendulum-v1 transitions (test_train's ``pendulum_data``)."""
+    from test_train import pendulum_data
 
-    env = gym.make("Pendulum-v1", max_episode_steps=length)
-    rng = np.random.default_rng(seed)
-    cols = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
-    for e in range(episodes):
-        obs, _ = env.reset(seed=seed * 100 + e)
-        for t in range(length):
-            a = rng.uniform(-2, 2, size=(1,)).astype(np.float32)
-            nobs, r, term, trunc, _ = env.step(a)
-            for k, v in zip(cols, (obs, a * act_scale, r, nobs, term, trunc)):
-                cols[k].append(v)
-            obs = nobs
+    data = pendulum_data(episodes=episodes, length=length, seed=seed)
+    cols = {
+        "observations": data.observations,
+        "actions": np.zeros(len(data), dtype=np.int64) if discrete else data.actions * act_scale,
+        "rewards": data.rewards,
+        "next_observations": data.next_observations,
+        "terminals": data.terminations,
+        "timeouts": data.truncations,
+    }
     with h5py.File(path, "w") as f:
         for k, v in cols.items():
-            arr = np.asarray(v)
-            if k in ("observations", "next_observations", "actions", "rewards"):
-                arr = arr.astype(np.float32)
-            if k == "actions" and discrete:
-                arr = np.zeros(len(arr), dtype=np.int64)
-            f.create_dataset(k, data=arr if k not in ("terminals", "timeouts") else arr.astype(bool))
+            f.create_dataset(k, data=v)
     return path  # like a real D4RL file, it names no env: pass --env
 
 
@@ -53,12 +46,6 @@ def loader_available() -> bool:
 
 
 needs_loader = pytest.mark.skipif(not loader_available(), reason="offshift.data.io.load not built yet")
-
-
-def run_cli(argv, capsys):
-    code = main(argv)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def base_args(tmp_path, *extra):
@@ -93,11 +80,7 @@ def base_args(tmp_path, *extra):
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, message):
     code, out, err = run_cli(base_args(tmp_path, *extra), capsys)
-    assert code == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("offshift train: error:") and message in lines[0], lines[0]
-    assert "Traceback" not in err
+    assert_one_line_error(code, err, "train", message)
     assert not (tmp_path / "out").exists()  # nothing written for bad input
 
 
@@ -240,3 +223,27 @@ def test_negative_shift_lists_parse_without_equals():
     assert args.shifts == "-8,0,8"
     with pytest.raises(SystemExit):  # an unknown option is still an option
         build_parser().parse_args(["train", "--algo", "bcq", "--dataset", "d", "--steps", "1", "--out", "o", "-x,y"])
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--algo", "bcq", "--dataset", "d", "--steps", "1", "--out", "o", "--shifts", "-8,0", "--set", "tau=0.01"],
+        ["online", "--algo", "rrs", "--env", "Hopper-v5", "--steps", "10", "--out", "o", "--shifts=-0.5,0,0.5"],
+    ],
+)
+def test_recorded_command_parses_back_to_the_same_arguments(argv):
+    """The command a run record stores is runnable: no argument the CLI itself added (``command_line``)."""
+    import shlex
+
+    from offshift.cli import build_parser
+    from offshift.commands._shared import canonical_command
+
+    args = build_parser().parse_args(argv)
+    args.command_line = shlex.join(["offshift", *argv])  # what cli.main adds before calling the command
+    recorded = canonical_command(args, argv[0])
+    assert recorded.startswith(f"offshift {argv[0]} ") and "--command-line" not in recorded
+    back = build_parser().parse_args(shlex.split(recorded)[1:])
+    assert {k: v for k, v in vars(back).items() if k != "func"} == {
+        k: v for k, v in vars(args).items() if k not in ("func", "command_line")
+    }

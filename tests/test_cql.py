@@ -15,6 +15,7 @@ from offshift.algos.registry import Spaces
 from offshift.errors import ConfigError
 
 from offline_utils import SPACES, buffer_for, network_params, random_transitions, roundtrip, snapshot, tiny_config
+from offline_utils import assert_same_seed_is_bitwise_deterministic, run_updates
 
 
 def test_defaults_are_the_authors():
@@ -145,20 +146,8 @@ def test_switches_lagrange_and_entropy_tuning():
         assert sign * agent.log_alpha_prime.item() > 0
 
 
-def _run(agent, buf, n):
-    for _ in range(n):
-        agent.update(buf.sample(agent.config.batch_size))
-
-
 def test_same_seed_is_bitwise_deterministic():
-    data = random_transitions()
-    states = []
-    for seed in (5, 5, 6):
-        agent = cql.make(tiny_config(cql), SPACES, members=2, seed=seed)
-        _run(agent, buffer_for(data, [0.0, 1.0], seed=1), 20)
-        states.append(snapshot(agent))
-    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
-    assert not all(torch.equal(states[0][k], states[2][k]) for k in states[0])
+    assert_same_seed_is_bitwise_deterministic(cql)
 
 
 def test_resume_is_bit_exact():
@@ -166,14 +155,14 @@ def test_resume_is_bit_exact():
     cfg = tiny_config(cql, with_lagrange=True, policy_eval_start=12)  # resume inside the BC warm-up
     a = cql.make(cfg, SPACES, members=2, seed=0)
     buf_a = buffer_for(data, [0.0, 1.0], seed=3)
-    _run(a, buf_a, 10)
+    run_updates(a, buf_a, 10)
     state = roundtrip(a.state_dict())
     b = cql.make(cfg, SPACES, members=2, seed=42)
     b.load_state_dict(state)
     buf_b = buffer_for(data, [0.0, 1.0], seed=0)
     buf_b.load_state_dict(buf_a.state_dict(include_data=False))
-    _run(a, buf_a, 10)
-    _run(b, buf_b, 10)
+    run_updates(a, buf_a, 10)
+    run_updates(b, buf_b, 10)
     sa, sb = snapshot(a), snapshot(b)
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
     obs = torch.randn(2, 5, 3)
@@ -184,7 +173,7 @@ def test_act_is_tanh_of_the_mean_and_explore_samples():
     agent = cql.make(tiny_config(cql), SPACES, members=2, seed=0)
     assert isinstance(agent, Agent) and agent.num_policies == agent.members == 2
     assert agent.critic.members == 4 and agent.actor.net.members == 2  # twin critics on the member axis
-    _run(agent, buffer_for(random_transitions(), [0.0, 1.0]), 3)
+    run_updates(agent, buffer_for(random_transitions(), [0.0, 1.0]), 3)
     obs = torch.randn(2, 7, 3)
     greedy = agent.act(obs)
     mean, _ = agent.actor(obs)
@@ -208,7 +197,7 @@ def test_compiled_update_matches_eager():
     agents = [cql.make(tiny_config(cql, compile=flag, with_lagrange=True), SPACES, members=2, seed=0)
               for flag in (False, True)]
     for agent in agents:
-        _run(agent, buffer_for(data, [0.0, 1.0], seed=2), 5)
+        run_updates(agent, buffer_for(data, [0.0, 1.0], seed=2), 5)
     pa, pb = network_params(agents[0]), network_params(agents[1])
     for k in pa:
         torch.testing.assert_close(pa[k], pb[k], rtol=1e-4, atol=1e-5)

@@ -90,3 +90,54 @@ def test_cli_check_missing_reference_exit_2(tmp_path, capsys):
     assert main(["check", str(folder), "--against", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "leaderboard.csv" in err[0]
+
+
+def test_check_against_its_own_leaderboard_is_ok_despite_csv_rounding(tmp_path):
+    """The CSV keeps 2 decimals; a row must not regress (or improve) against its own rounded interval."""
+    recs = sweep({0.0: [1.23456], 8.0: [2.34567], -8.0: [0.114, 0.114]})  # one-value intervals: lo == hi == mean
+    write_leaderboard(recs, tmp_path / "ref", title="ref", reps=200, plots=False)
+    results = check(recs, tmp_path / "ref")
+    assert {r.key.shift: r.status for r in results} == {"-8": "ok", "0": "ok", "+8": "ok"}
+    # a real drop below the rounded interval still regresses
+    worse = check(sweep({0.0: [1.21], 8.0: [2.34567], -8.0: [0.114, 0.114]}), tmp_path / "ref")
+    assert {r.key.shift: r.status for r in worse}["0"] == "regressed"
+
+
+@pytest.mark.parametrize("reps", ["0", "-3"])
+def test_cli_leaderboard_bad_reps_is_one_line(tmp_path, capsys, reps):
+    from cli_helpers import assert_one_line_error, run_cli
+
+    folder = tmp_path / "r"
+    folder.mkdir()
+    for r in sweep({0.0: [0, 1], 8.0: [2, 3]}):
+        r.save(folder / f"{r.run_key}.json")
+    code, _, err = run_cli(["leaderboard", str(folder), "--out", str(tmp_path / "lb"), "--reps", reps], capsys)
+    assert_one_line_error(code, err, "leaderboard", "--reps")
+    assert not (tmp_path / "lb").exists()
+
+
+def test_cli_leaderboard_out_is_a_file_is_one_line(tmp_path, capsys):
+    from cli_helpers import assert_one_line_error, run_cli
+
+    folder = tmp_path / "r"
+    folder.mkdir()
+    rec(0.0, 0, 1.0).save(folder / "a.json")
+    (tmp_path / "file").write_text("x")
+    code, _, err = run_cli(["leaderboard", str(folder), "--out", str(tmp_path / "file"), "--no-plots"], capsys)
+    assert_one_line_error(code, err, "leaderboard", "not a folder")
+
+
+def test_cli_check_malformed_reference_is_one_line(tmp_path, capsys):
+    from cli_helpers import assert_one_line_error, run_cli
+
+    folder = tmp_path / "r"
+    folder.mkdir()
+    rec(0.0, 0, 1.0).save(folder / "a.json")
+    write_leaderboard([rec(0.0, 0, 1.0)], tmp_path / "ref", title="ref", reps=100, plots=False)
+    csv_path = tmp_path / "ref" / "leaderboard.csv"
+    head, row = csv_path.read_text().splitlines()
+    cells = row.split(",")
+    cells[head.split(",").index("mean_lo")] = "oops"
+    csv_path.write_text(head + "\n" + ",".join(cells) + "\n")
+    code, _, err = run_cli(["check", str(folder), "--against", str(tmp_path / "ref")], capsys)
+    assert_one_line_error(code, err, "check", "line 2: mean_lo must be a number")

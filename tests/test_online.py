@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from cli_helpers import assert_one_line_error, run_cli
 from offshift.cli import main as cli_main
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, build, train_online
@@ -278,9 +279,42 @@ def test_cli_online_run_and_errors(tmp_path, capsys):
         (["--algo", "rrs", "--env", "Hopper-v5", "--reward-shift", "1"], "--reward-shift applies to td3"),
         (["--algo", "dqn", "--env", "NoSuchEnv-v0"], "unknown environment id"),
     ]:
-        rc = cli_main(["online", *argv, "--steps", "10", "--out", str(tmp_path / "x")])
-        err = capsys.readouterr().err
-        assert rc == 2 and match in err and err.count("\n") == 1, (argv, err)
+        rc, _, err = run_cli(["online", *argv, "--steps", "10", "--out", str(tmp_path / "x")], capsys)
+        assert_one_line_error(rc, err, "online", match)
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--algo", "td3", "--seed", "-1"], "seed"),
+        (["--algo", "td3", "--eval-every", "-5"], "eval_every"),
+        (["--algo", "td3", "--checkpoint-every", "-1"], "checkpoint_every"),
+        (["--algo", "td3", "--log-every", "0"], "log_every"),
+        (["--algo", "ensemble-td3", "--shift-range", "1.0"], "--shift-range applies to rrs"),
+        (["--algo", "bootstrapped-td3", "--shift-range", "1.0"], "--shift-range applies to rrs"),
+        (["--algo", "rrs", "--shifts=0,1", "--shift-range", "1.0"], "not both"),
+    ],
+)
+def test_cli_online_bad_values_fail_before_any_work(tmp_path, capsys, argv, match):
+    rc, _, err = run_cli(["online", *argv, "--env", "Hopper-v5", "--steps", "10", "--no-progress",
+                          "--out", str(tmp_path / "x")], capsys)
+    assert_one_line_error(rc, err, "online", match)
+    assert not (tmp_path / "x").exists()
+
+
+def test_online_run_config_validates_schedule_fields():
+    for field, value in (("seed", -1), ("eval_every", -5), ("checkpoint_every", -1), ("log_every", 0),
+                         ("eval_episodes", 0), ("keep_checkpoints", 0)):
+        with pytest.raises(ConfigError, match=field):
+            OnlineRunConfig(algo="td3", env_id="Hopper-v5", steps=10, **{field: value})
+
+
+def test_cli_online_negative_shift_list_parses_without_equals():
+    from offshift.cli import build_parser
+
+    args = build_parser().parse_args(["online", "--algo", "rrs", "--env", "Hopper-v5", "--steps", "1", "--out", "o",
+                                      "--shifts", "-0.5,0,0.5"])
+    assert args.shifts == "-0.5,0,0.5"
 
 
 def test_trainer_schedule_follows_the_algorithm():

@@ -140,3 +140,15 @@ def test_provenance_is_filled():
 def test_tuples_in_configs_survive_the_round_trip(tmp_path):
     rec = full_record(algo_config={"hidden": (64, 64), "nested": {"t": (1, (2, 3))}})
     assert RunRecord.load(rec.save(tmp_path / "r.json")) == rec
+
+
+def test_atomic_write_never_replaces_a_folder_with_a_file(tmp_path):
+    from offshift.atomic import write_text_atomic
+
+    folder = tmp_path / "x.json"
+    folder.mkdir()
+    (folder / "keep.txt").write_text("x")
+    with pytest.raises(IsADirectoryError):
+        write_text_atomic(folder, "{}", overwrite=True)
+    assert (folder / "keep.txt").read_text() == "x"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]  # no temporary left behind

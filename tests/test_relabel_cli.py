@@ -133,3 +133,14 @@ def test_card_source_default_dest_is_the_minari_root(minari_root, capsys):
     a, b = od.load("pendulum-random-10k"), od.load("offshift/pendulum-random-10k-shift-minus2-v0")
     _assert_only_rewards_changed(a, b, 1.0, -2.0)
     assert b.meta.provenance[-1]["source"] == "offshift/pendulum-random-10k-v0"
+
+
+def test_data_format_with_a_d4rl_dest_is_refused(tmp_path, capsys):
+    from cli_helpers import assert_one_line_error, run_cli
+
+    src = tmp_path / "d.hdf5"
+    write_d4rl(src)
+    for extra in (["--out", str(tmp_path / "o.hdf5")], []):  # explicit and derived .hdf5 DEST
+        code, _, err = run_cli(["relabel", str(src), "--shift", "1", "--data-format", "arrow", *extra], capsys)
+        assert_one_line_error(code, err, "relabel", "--data-format")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.hdf5"]

@@ -130,3 +130,52 @@ def test_ray_executor_matches_local(tmp_path):
     out = sweep(spec, ray_res, executor="ray", progress=False)
     assert out["completed"] == 2
     assert numbers(local) == numbers(ray_res) and len(numbers(local)) == 4
+
+
+OFFLINE_HEAD = 'kind = "offline"\ndatasets = ["x"]\nalgorithms = ["bcq"]\n'
+ONLINE_HEAD = 'kind = "online"\nenvs = ["MountainCar-v0"]\narms = [{label = "DQN", algo = "dqn"}]\n'
+
+
+BAD_SPECS = [
+    (OFFLINE_HEAD + 'seeds = [0]\nshifts = ["a"]\n[budget]\nsteps = 5\n', "shifts"),
+    (OFFLINE_HEAD + 'seeds = ["a"]\n[budget]\nsteps = 5\n', "seeds"),
+    (OFFLINE_HEAD + 'seeds = [-1]\n[budget]\nsteps = 5\n', "seeds"),
+    (OFFLINE_HEAD + 'seeds = 0\n[budget]\nsteps = 5\n', "seeds must be a list"),
+    ('kind = "offline"\ndatasets = "hopper"\nalgorithms = ["bcq"]\nseeds = [0]\n[budget]\nsteps = 5\n',
+     "datasets must be a list"),
+    (OFFLINE_HEAD + 'seeds = [0]\noverrides = 3\n[budget]\nsteps = 5\n', "overrides"),
+    (OFFLINE_HEAD + 'seeds = [0]\n[overrides]\nbcq = 3\n[budget]\nsteps = 5\n', "overrides"),
+    (OFFLINE_HEAD + 'seeds = [0]\nbudget = 5\n', "budget"),
+    (OFFLINE_HEAD + 'seeds = [0]\n[budget]\nsteps = "a"\n', "budget.steps"),
+    (OFFLINE_HEAD + 'seeds = [0]\nterminal_modes = ["sticky"]\n[budget]\nsteps = 5\n', "terminal_modes"),
+    (OFFLINE_HEAD + 'seeds = [0]\nscales = [0]\n[budget]\nsteps = 5\n', "scales"),
+    (OFFLINE_HEAD + 'seeds = [0]\ngamma = 1.5\n[budget]\nsteps = 5\n', "gamma"),
+    (OFFLINE_HEAD + 'seeds = [0]\nenvs = ["Hopper-v5"]\n[budget]\nsteps = 5\n', "'envs' applies to online"),
+    (ONLINE_HEAD + 'seeds = [0]\nshifts = [0, 1]\n[budget]\nsteps = 5\n', "'shifts' applies to offline"),
+    (ONLINE_HEAD + 'seeds = [0]\nterminal_modes = ["absorbing"]\n[budget]\nsteps = 5\n', "applies to offline"),
+    (ONLINE_HEAD.replace('"dqn"', '"sac"') + 'seeds = [0]\n[budget]\nsteps = 5\n', "arms: algo"),
+    (OFFLINE_HEAD.replace('"bcq"', '"td3"') + 'seeds = [0]\n[budget]\nsteps = 5\n', "algorithms"),
+]
+
+
+@pytest.mark.parametrize("text, match", BAD_SPECS, ids=[f"{i}-{m}" for i, (_, m) in enumerate(BAD_SPECS)])
+def test_bad_spec_values_are_config_errors(tmp_path, capsys, text, match):
+    from cli_helpers import assert_one_line_error, run_cli
+    from offshift.errors import ConfigError
+
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match="bad.toml: ") as exc:
+        load_spec(p)
+    assert match in str(exc.value)
+    code, _, err = run_cli(["sweep", str(p), "--results", str(tmp_path / "res"), "--dry-run"], capsys)
+    assert_one_line_error(code, err, "sweep", match)
+
+
+def test_cli_address_without_ray_executor_is_refused(tmp_path, capsys):
+    from cli_helpers import assert_one_line_error, run_cli
+
+    spec = write_spec(tmp_path / "s.toml")
+    code, _, err = run_cli(["sweep", str(spec), "--results", str(tmp_path / "res"), "--address", "ray://h:10001",
+                            "--dry-run"], capsys)
+    assert_one_line_error(code, err, "sweep", "--executor ray")

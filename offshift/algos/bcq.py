@@ -22,7 +22,6 @@ so the M copies would compute bitwise the same thing: members share one VAE (mem
 from __future__ import annotations
 
 import copy
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -316,7 +315,7 @@ class BCQ:
         return {
             "algo": "bcq",
             "members": self.members,
-            "config": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self.config).items()},
+            "config": C.config_state(self.config),
             "modules": {k: v.state_dict() for k, v in self._modules().items()},
             "optimizers": {k: v.state_dict() for k, v in self._optimizers().items()},
             "generator": C.generator_state(self.generator),
@@ -325,9 +324,7 @@ class BCQ:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("algo") != "bcq" or state.get("members") != self.members:
-            raise ValueError(f"state is for algo={state.get('algo')!r} members={state.get('members')}, "
-                             f"not bcq members={self.members}")
+        C.check_state_owner(state, "bcq", self.members)
         for k, mod in self._modules().items():
             mod.load_state_dict(state["modules"][k])
         for k, opt in self._optimizers().items():

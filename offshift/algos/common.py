@@ -18,8 +18,9 @@ sweep therefore performs the same computation as the single run with the same se
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Any, Callable, Iterable, Sequence, TypeVar
+from typing import Any, Callable, Iterable, Mapping, Sequence, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -28,7 +29,7 @@ from torch import nn
 from offshift.algos.registry import Spaces
 from offshift.buffer import Batch
 from offshift.errors import ConfigError
-from offshift.nets import VectorizedMLP, member_generators
+from offshift.nets import VectorizedMLP, member_generators, stream_seed
 
 # Streams separate the independent uses of one run seed (see member_generators).
 STREAM_ACTOR = 1
@@ -85,9 +86,9 @@ def check_make_args(algo: str, spaces: Spaces, members: int, init_offsets: torch
 
 # -- randomness ---------------------------------------------------------------------------
 def seeded_generator(seed: int, stream: int, device: torch.device) -> torch.Generator:
-    """A generator on ``device`` for one use of the run seed (same formula as member_generators)."""
+    """A generator on ``device`` for one use of the run seed (the seed member_generators gives member 0)."""
     g = torch.Generator(device=device)
-    g.manual_seed(int(seed) * 1_000_003 + stream * 7_919)
+    g.manual_seed(stream_seed(seed, stream))
     return g
 
 
@@ -260,6 +261,18 @@ def maybe_compile(fn: F_, enabled: bool) -> F_:
     if not enabled:
         return fn
     return torch.compile(fn, dynamic=False)  # type: ignore[return-value]
+
+
+def config_state(config: Any) -> dict[str, Any]:
+    """A config dataclass as plain values (tuples as lists), for a state dict loaded with ``weights_only``."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
+
+
+def check_state_owner(state: Mapping[str, Any], algo: str, members: int) -> None:
+    """Refuse a state dict written by another algorithm or member count."""
+    if state.get("algo") != algo or state.get("members") != members:
+        raise ValueError(f"state is for algo={state.get('algo')!r} members={state.get('members')}, "
+                         f"not {algo} members={members}")
 
 
 def generator_state(g: torch.Generator) -> torch.Tensor:

@@ -37,7 +37,6 @@ entropy temperature included -- is invariant to a constant offset of the critics
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -367,7 +366,7 @@ class CQL:
         return {
             "algo": "cql",
             "members": self.members,
-            "config": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self.config).items()},
+            "config": C.config_state(self.config),
             "modules": {
                 "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
                 "critic_target": self.critic_target.state_dict(),
@@ -381,9 +380,7 @@ class CQL:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("algo") != "cql" or state.get("members") != self.members:
-            raise ValueError(f"state is for algo={state.get('algo')!r} members={state.get('members')}, "
-                             f"not cql members={self.members}")
+        C.check_state_owner(state, "cql", self.members)
         self.actor.load_state_dict(state["modules"]["actor"])
         self.critic.load_state_dict(state["modules"]["critic"])
         self.critic_target.load_state_dict(state["modules"]["critic_target"])

@@ -15,10 +15,9 @@ one run record is written under ``OUT/records/``.
 from __future__ import annotations
 
 import argparse
-import json
-import shlex
 from typing import Any
 
+from offshift.commands._shared import accept_negative_lists, canonical_command, format_table, parse_key_values
 from offshift.errors import ConfigError
 
 DESCRIPTION = (
@@ -37,7 +36,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--preset", default="paper", help="paper (the authors' settings), small, or cleanrl (dqn/rnd)")
     p.add_argument("--shifts", default=None, metavar="LIST", help="rrs: the K shifts b_k, e.g. --shifts=-0.5,0,0.5")
     p.add_argument("--num-critics", type=int, default=None, metavar="K", help="ensemble/bootstrapped/rrs: pairs or heads (default 3)")
-    p.add_argument("--shift-range", type=float, default=None, help="rrs: evenly spaced shifts in [-R, R] (default 0.5)")
+    p.add_argument("--shift-range", type=float, default=None, metavar="R", help="rrs: evenly spaced shifts in [-R, R] (default 0.5)")
     p.add_argument("--switch-every", type=int, default=None, help="rrs/ensemble/bootstrapped: env steps between redraws (default 1000)")
     p.add_argument("--reward-shift", type=float, default=None, metavar="B", help="td3: train on r + B (Humanoid: -5 removes the alive bonus)")
     p.add_argument("--shift", type=float, default=None, metavar="B", help="dqn/rnd: train on r + B (paper: DQN -0.5, RND -1.0/-1.5)")
@@ -53,21 +52,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR")
+    accept_negative_lists(p)
     p.set_defaults(func=run)
-
-
-def _key_values(items: list[str], flag: str) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"{flag} {item!r}: expected KEY=VALUE")
-        key, text = item.split("=", 1)
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        out[key.strip()] = tuple(value) if isinstance(value, list) else value
-    return out
 
 
 def algo_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -75,7 +61,7 @@ def algo_overrides(args: argparse.Namespace) -> dict[str, Any]:
     from offshift.train import parse_shifts
 
     algo = args.algo
-    out = _key_values(args.set, "--set")
+    out = parse_key_values(args.set, "--set")
     if args.reward_shift is not None:
         if algo != "td3":
             raise ConfigError(f"--reward-shift applies to td3 (got --algo {algo}; rrs takes --shifts, dqn/rnd --shift)")
@@ -94,6 +80,12 @@ def algo_overrides(args: argparse.Namespace) -> dict[str, Any]:
                 + ")"
             )
         out["shifts"] = parse_shifts(args.shifts)
+    if args.shift_range is not None:
+        # only rrs spaces its shifts over [-R, R]; ensemble/bootstrapped critics train on the raw reward
+        if algo != "rrs":
+            raise ConfigError(f"--shift-range applies to rrs (--algo {algo} trains every critic on its one reward)")
+        if args.shifts is not None:
+            raise ConfigError("give --shifts LIST or --shift-range R, not both (--shifts would win silently)")
     for flag, name in (("num_critics", "num_critics"), ("shift_range", "shift_range"), ("switch_every", "switch_every")):
         value = getattr(args, flag)
         if value is not None:
@@ -115,7 +107,7 @@ def build_run(args: argparse.Namespace) -> Any:
         seed=args.seed,
         preset=args.preset,
         overrides=algo_overrides(args),
-        env_kwargs=_key_values(args.env_kwarg, "--env-kwarg"),
+        env_kwargs=parse_key_values(args.env_kwarg, "--env-kwarg", "KEY"),
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         checkpoint_every=args.checkpoint_every,
@@ -126,23 +118,7 @@ def build_run(args: argparse.Namespace) -> Any:
     )
 
 
-def canonical_command(args: argparse.Namespace) -> str:
-    parts = ["offshift", "online"]
-    for key, value in sorted(vars(args).items()):
-        if key in ("func", "command") or value is None or value is False or value == []:
-            continue
-        flag = "--" + key.replace("_", "-")
-        if value is True:
-            parts.append(flag)
-        elif isinstance(value, list):
-            parts += [f"{flag}={v}" for v in value]
-        else:
-            parts.append(f"{flag}={value}")
-    return shlex.join(parts)
-
-
 def run(args: argparse.Namespace) -> int:
-    from offshift.commands.train import format_table
     from offshift.online import train_online
 
     run_config = build_run(args)
@@ -151,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         resume=args.resume,
         progress=False if args.no_progress else None,
-        command=canonical_command(args),
+        command=canonical_command(args, "online"),
     )
     print(format_table(records))
     print(f"records: {args.out}/records/")

@@ -50,7 +50,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the small nets gain little from more)")
     p.add_argument("--out", default="runs/quickstart", metavar="DIR")
     p.add_argument("--no-progress", action="store_true")
-    from offshift.commands.train import accept_negative_lists
+    from offshift.commands._shared import accept_negative_lists
 
     accept_negative_lists(p)
     p.set_defaults(func=run)
@@ -131,10 +131,8 @@ def quickstart(
 
 
 def run(args: argparse.Namespace) -> int:
-    from offshift.commands.train import format_table
+    from offshift.commands._shared import format_table, set_threads
     from offshift.train import parse_shifts
-
-    from offshift.commands.train import set_threads
 
     if args.threads < 1:
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")

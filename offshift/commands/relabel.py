@@ -113,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         dest = args.out
     fmt = io.dest_format(dest, fmt)
+    if fmt == "d4rl" and args.data_format is not None:
+        raise ConfigError(f"--data-format picks a Minari backend; DEST '{dest}' is a D4RL .hdf5 file")
     target = io.dest_path(dest, fmt)
 
     if src.path is not None and (_same(src.path, target) or src.path.resolve() == target.resolve()):
@@ -129,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     if fmt == "minari":
         attrs = dict(new.meta.attrs)
         mm = dict(attrs.get("minari_metadata") or {})
-        what = f"rewards relabeled by offshift to {args.scale:g}*r {'+' if args.shift >= 0 else '-'} {abs(args.shift):g}"
+        what = f"rewards relabeled by offshift to {_equation(args.scale, args.shift)}"
         what += f" ({args.terminal_mode}" + (f", gamma={args.gamma:g})" if args.gamma is not None else ")")
         mm["description"] = f"{mm['description'].rstrip('. ')}; {what}" if mm.get("description") else what
         attrs["minari_metadata"] = mm
@@ -144,11 +146,16 @@ def run(args: argparse.Namespace) -> int:
     mode = args.terminal_mode + (f", gamma={args.gamma:g}" if args.gamma is not None else "")
     print(
         f"wrote {written} ({fmt}{'/' + backend if fmt == 'minari' else ''}): {len(new)} transitions, "
-        f"{new.num_episodes} episodes; rewards {args.scale:g}*r {'+' if args.shift >= 0 else '-'} "
-        f"{abs(args.shift):g} ({mode}); reward range [{_f(r1.min())}, {_f(r1.max())}] -> "
+        f"{new.num_episodes} episodes; rewards {_equation(args.scale, args.shift)} ({mode}); "
+        f"reward range [{_f(r1.min())}, {_f(r1.max())}] -> "
         f"[{_f(r0.min())}, {_f(r0.max())}]; checksum {new.checksum()}"
     )
     return 0
+
+
+def _equation(scale: float, shift: float) -> str:
+    """``2*r - 0.5``: the relabel as users read it (multiply first)."""
+    return f"{scale:g}*r {'+' if shift >= 0 else '-'} {abs(shift):g}"
 
 
 def _f(x: float) -> str:

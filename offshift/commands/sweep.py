@@ -15,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("spec", help="sweep spec (TOML)")
     p.add_argument("--results", required=True, help="results folder (run records, checkpoints, index)")
-    p.add_argument("--workers", type=int, default=1, help="parallel jobs (torch threads split evenly; default 1)")
+    p.add_argument("--workers", type=int, default=1, help="parallel jobs (default 1)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads per job (default 1: the nets are small)")
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="where jobs run (default local)")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
@@ -28,7 +29,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    summary = sweep(args.spec, args.results, workers=args.workers, executor=args.executor, address=args.address,
+    if args.address is not None and args.executor != "ray":
+        raise ConfigError(f"--address names a Ray cluster; it needs --executor ray (got --executor {args.executor})")
+    summary = sweep(args.spec, args.results, workers=args.workers, threads=args.threads, executor=args.executor, address=args.address,
                     command=args.command_line, dry_run=args.dry_run)
     if args.dry_run:
         print(f"{summary['runs']} runs, {summary['skipped']} done, {summary['jobs']} jobs to run:")

@@ -10,11 +10,15 @@ minibatches), each writing its own run record under ``OUT/records/``.
 from __future__ import annotations
 
 import argparse
-import json
-import re
-import shlex
 from typing import Any
 
+from offshift.commands._shared import (
+    accept_negative_lists,
+    canonical_command,
+    format_table,
+    parse_key_values,
+    set_threads,
+)
 from offshift.errors import ConfigError
 
 DESCRIPTION = (
@@ -64,15 +68,6 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def accept_negative_lists(parser: argparse.ArgumentParser) -> None:
-    """Let ``--shifts -8,0,8`` parse: argparse takes a value that starts with '-' for an option
-    unless it looks like a negative number, and its test for that (a private attribute, present
-    in every CPython 3.x argparse) knows no comma lists. Without the attribute, ``--shifts=-8,0``
-    still works."""
-    if hasattr(parser, "_negative_number_matcher"):
-        parser._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*(,[-+]?[\d.eE+-]*)+$")
-
-
 def _float(name: str, text: str | None) -> float | None:
     if text is None:
         return None
@@ -80,21 +75,6 @@ def _float(name: str, text: str | None) -> float | None:
         return float(text)
     except ValueError:
         raise ConfigError(f"{name}: '{text}' is not a number") from None
-
-
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``["critic_hidden=[64,64]", "tau=0.01"]`` -> values parsed as JSON (lists become tuples), else strings."""
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE")
-        key, text = item.split("=", 1)
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        out[key.strip()] = tuple(value) if isinstance(value, list) else value
-    return out
 
 
 def build_run(args: argparse.Namespace) -> Any:
@@ -113,7 +93,7 @@ def build_run(args: argparse.Namespace) -> Any:
     resolve_device(args.device)  # --device cuda without CUDA -> ConfigError before any loading
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")
-    overrides = parse_overrides(args.set)
+    overrides = parse_key_values(args.set, "--set")
     gamma = _float("--gamma", args.gamma)
     algo_config, _ = build_algo_config(module, args.preset, overrides, gamma)
     batch_size = args.batch_size if args.batch_size is not None else getattr(algo_config, "batch_size", 256)
@@ -143,60 +123,12 @@ def build_run(args: argparse.Namespace) -> Any:
     )
 
 
-def format_table(records: list[Any]) -> str:
-    """A small fixed-width table: dataset, algo, shift, seed, normalized score, raw return, status."""
-    from offshift.train import iter_records
-
-    rows = list(iter_records(records))
-    head = ("dataset", "algo", "shift", "mode", "seed", "score", "return", "status")
-    lines = [
-        (
-            str(r["dataset"]),
-            r["algorithm"],
-            "-" if r["shift"] is None else f"{r['shift']:+g}",
-            r["terminal_mode"],
-            str(r["seed"]),
-            "n/a" if r["normalized_score"] is None else f"{r['normalized_score']:.1f}",
-            "n/a" if r["return"] is None else f"{r['return']:.1f}",
-            r["status"],
-        )
-        for r in rows
-    ]
-    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
-    fmt = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
-    return "\n".join([fmt(head), fmt(tuple("-" * w for w in widths)), *map(fmt, lines)])
-
-
-def set_threads(threads: int | None) -> None:
-    """Set torch's intra-op CPU threads for this process (the CLI's choice, never on import)."""
-    if threads is not None:
-        import torch
-
-        torch.set_num_threads(threads)
-
-
-def canonical_command(args: argparse.Namespace) -> str:
-    """The command as parsed (every option spelled out), for the run record."""
-    parts = ["offshift", "train"]
-    for key, value in sorted(vars(args).items()):
-        if key in ("func", "command") or value is None or value is False or value == []:
-            continue
-        flag = "--" + key.replace("_", "-")
-        if value is True:
-            parts.append(flag)
-        elif isinstance(value, list):
-            parts += [f"{flag}={v}" for v in value]
-        else:
-            parts.append(f"{flag}={value}")
-    return shlex.join(parts)
-
-
 def run(args: argparse.Namespace) -> int:
     from offshift.train import train_offline
 
     run_config = build_run(args)
     set_threads(args.threads)
-    command = canonical_command(args)
+    command = canonical_command(args, "train")
     records = train_offline(
         run_config,
         args.out,

@@ -1,0 +1,89 @@
+"""Argument helpers and output the training subcommands share (train, online, quickstart).
+
+Not a subcommand: ``offshift.cli`` registers only the names in its ``COMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shlex
+from typing import Any
+
+from offshift.errors import ConfigError
+
+# Set on the parsed namespace by the CLI itself, not options a user gave.
+_NOT_OPTIONS = ("func", "command", "command_line")
+
+
+def accept_negative_lists(parser: argparse.ArgumentParser) -> None:
+    """Let ``--shifts -8,0,8`` parse: argparse takes a value that starts with '-' for an option
+    unless it looks like a negative number, and its test for that (a private attribute, present
+    in every CPython 3.x argparse) knows no comma lists. Without the attribute, ``--shifts=-8,0``
+    still works."""
+    if hasattr(parser, "_negative_number_matcher"):
+        parser._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*(,[-+]?[\d.eE+-]*)+$")
+
+
+def parse_key_values(items: list[str], flag: str, what: str = "FIELD") -> dict[str, Any]:
+    """``["critic_hidden=[64,64]", "tau=0.01"]`` -> values parsed as JSON (lists become tuples), else strings."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"{flag} {item!r}: expected {what}=VALUE")
+        key, text = item.split("=", 1)
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def canonical_command(args: argparse.Namespace, command: str) -> str:
+    """``offshift COMMAND`` with every option as parsed spelled out, for the run record (re-runnable)."""
+    parts = ["offshift", command]
+    for key, value in sorted(vars(args).items()):
+        if key in _NOT_OPTIONS or value is None or value is False or value == []:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            parts.append(flag)
+        elif isinstance(value, list):
+            parts += [f"{flag}={v}" for v in value]
+        else:
+            parts.append(f"{flag}={value}")
+    return shlex.join(parts)
+
+
+def set_threads(threads: int | None) -> None:
+    """Set torch's intra-op CPU threads for this process (the CLI's choice, never on import)."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def format_table(records: list[Any]) -> str:
+    """A small fixed-width table: dataset, algo, shift, seed, normalized score, raw return, status."""
+    from offshift.train import iter_records
+
+    rows = list(iter_records(records))
+    head = ("dataset", "algo", "shift", "mode", "seed", "score", "return", "status")
+    lines = [
+        (
+            str(r["dataset"]),
+            r["algorithm"],
+            "-" if r["shift"] is None else f"{r['shift']:+g}",
+            r["terminal_mode"],
+            str(r["seed"]),
+            "n/a" if r["normalized_score"] is None else f"{r['normalized_score']:.1f}",
+            "n/a" if r["return"] is None else f"{r['return']:.1f}",
+            r["status"],
+        )
+        for r in rows
+    ]
+    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
+    fmt = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
+    return "\n".join([fmt(head), fmt(tuple("-" * w for w in widths)), *map(fmt, lines)])
