@@ -75,6 +75,7 @@ def base_args(tmp_path, *extra):
         (["--set", "gamma=2"], "gamma"),
         (["--steps", "0"], "steps"),
         (["--threads", "0"], "--threads"),
+        (["--batch-size", "8", "--set", "batch_size=9"], "disagrees"),
         (["--eval-episodes", "0"], "eval_episodes"),
     ],
 )
@@ -109,6 +110,7 @@ def test_round_trip_writes_records_and_resumes(tmp_path, capsys):
     assert all(r.status == "completed" and r.algorithm == "bcq" and r.seed == 3 and r.preset == "small" for r in recs)
     assert recs[0].dataset.source and recs[0].dataset.checksum.startswith("sha256:")
     assert recs[0].algo_config["actor_hidden"] == [16, 16] and recs[0].trainer_config["batch_size"] == 16
+    assert recs[0].algo_config["batch_size"] == 16  # --batch-size is one value, recorded where it is used
     assert recs[0].command.startswith("offshift train") and "--shifts=0,-8" in recs[0].command
     assert "bcq" in stdout and "-8" in stdout and "records:" in stdout
     # the same command again refuses to overwrite; with --resume it reproduces the records

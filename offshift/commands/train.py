@@ -94,9 +94,14 @@ def build_run(args: argparse.Namespace) -> Any:
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")
     overrides = parse_key_values(args.set, "--set")
+    if args.batch_size is not None:
+        # One batch size: the algorithm's config (recorded) and the Trainer's sampler agree.
+        if "batch_size" in overrides and overrides["batch_size"] != args.batch_size:
+            raise ConfigError(f"--batch-size {args.batch_size} disagrees with --set batch_size={overrides['batch_size']}")
+        overrides["batch_size"] = args.batch_size
     gamma = _float("--gamma", args.gamma)
     algo_config, _ = build_algo_config(module, args.preset, overrides, gamma)
-    batch_size = args.batch_size if args.batch_size is not None else getattr(algo_config, "batch_size", 256)
+    batch_size = getattr(algo_config, "batch_size", 256)
     trainer = TrainerConfig(
         steps=args.steps,
         batch_size=batch_size,
