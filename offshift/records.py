@@ -93,7 +93,8 @@ class CodeVersion:
     commit: str | None
     """Git commit of the source tree, None outside a checkout."""
     dirty: bool | None
-    """True when the tree had uncommitted changes (the commit alone does not say what ran)."""
+    """True when tracked files had uncommitted changes (the commit alone does not say what ran).
+    Untracked files (results folders inside the checkout) do not count."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -290,7 +291,7 @@ def code_version() -> CodeVersion:
         )
         commit = out.stdout.strip() or None
         status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain"], capture_output=True, text=True, timeout=10, check=True
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=10, check=True
         )
         dirty = bool(status.stdout.strip())
     except (OSError, subprocess.SubprocessError):
