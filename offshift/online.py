@@ -362,7 +362,7 @@ def train_online(
     """Build the run, train it on the shared Trainer and return its :class:`RunRecord` (one policy)."""
     from offshift.evaluate import EvalSpec, reference_scores
     from offshift.records import RunRecord, config_hash
-    from offshift.train import BUFFER_SEED_STREAM, Trainer, derive_seed, resolve_device
+    from offshift.train import BUFFER_SEED_STREAM, Trainer, derive_seed, extendable_key, resolve_device
 
     device = resolve_device(run.device)
     setup = build(
@@ -390,6 +390,7 @@ def train_online(
         "buffer_size": run.buffer_size,
     }
     key = config_hash({**base, "device": str(device)})
+    resume_key = extendable_key({**base, "device": str(device)})
     record = RunRecord(
         run_key=config_hash(base),
         group_key=key,
@@ -421,7 +422,7 @@ def train_online(
         eval_spec=EvalSpec(env=run.env_id, references=reference_scores(run.env_id)),
         records=[record],
         out_dir=out_dir,
-        checkpoint_key=key,
+        checkpoint_key=resume_key,
         collector=setup.collector,
         progress=progress,
         on_step=on_step,

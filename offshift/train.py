@@ -235,6 +235,20 @@ def list_checkpoints(out_dir: str | os.PathLike[str]) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def extendable_key(config: Mapping[str, Any]) -> str:
+    """The checkpoint key: the config hash without the trainer's step budget.
+
+    Nothing in a run depends on its total number of steps (no schedule is relative to
+    the end), so ``--resume`` with a larger ``--steps`` continues a finished run exactly as
+    a longer run would have gone -- except that the old end, if it is not a multiple of
+    ``eval_every``, leaves one extra evaluation point in the curve.
+    """
+    from offshift.records import config_hash
+
+    trainer = {k: v for k, v in dict(config["trainer"]).items() if k != "steps"}
+    return config_hash({**config, "trainer": trainer})
+
+
 def load_checkpoint(path: Path, *, key: str, device: torch.device) -> dict[str, Any]:
     """Load with ``weights_only=True``; refuse a checkpoint written under another config."""
     try:
@@ -632,6 +646,11 @@ class Trainer:
             raise
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise CheckpointError(f"{path}: checkpoint does not fit this run ({type(exc).__name__}: {exc})") from None
+        if self.step > self.config.steps:
+            raise CheckpointError(
+                f"{path}: checkpoint is at step {self.step}, past this run's --steps {self.config.steps}; "
+                "resume with at least that many steps"
+            )
         if len(self.curves) != self.agent.num_policies:
             raise CheckpointError(f"{path}: checkpoint has {len(self.curves)} policies, this run {self.agent.num_policies}")
         self.last_checkpoint_step = self.step
@@ -874,6 +893,7 @@ def train_offline(
     }
     base["trainer"].pop("device")
     group_key = config_hash({**base, "shifts": list(run.shifts), "device": str(device)})
+    resume_key = extendable_key({**base, "shifts": list(run.shifts), "device": str(device)})
     dataset_info = DatasetInfo(
         dataset_id=data.meta.dataset_id,
         source=data.meta.source or run.dataset,
@@ -915,7 +935,7 @@ def train_offline(
         eval_spec=eval_spec,
         records=templates,
         out_dir=out_dir,
-        checkpoint_key=group_key,
+        checkpoint_key=resume_key,
         progress=progress,
         on_step=on_step,
     )

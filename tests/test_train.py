@@ -467,3 +467,14 @@ def test_trainer_config_hash_fields():
     d = cfg.numbers_dict()
     assert "log_every" not in d and "checkpoint_every" not in d and d["steps"] == 10
     assert set(d) | set(TrainerConfig.BOOKKEEPING) == {f.name for f in dataclasses.fields(TrainerConfig)}
+
+
+def test_resume_with_more_steps_extends_the_run_exactly(data, tmp_path):
+    full = train(data, tmp_path / "full", run_config(steps=40))
+    short = train(data, tmp_path / "ext", run_config(steps=20))
+    assert short[0].status == "completed" and short[0].steps_done == 20
+    extended = train(data, tmp_path / "ext", run_config(steps=40), resume=True)
+    assert [r.numbers() for r in extended] == [r.numbers() for r in full]
+    assert_same_tensors(agent_state(tmp_path / "ext", 40), agent_state(tmp_path / "full", 40))
+    with pytest.raises(CheckpointError, match="past this run's --steps 30"):
+        train(data, tmp_path / "ext", run_config(steps=30), resume=True)

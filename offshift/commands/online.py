@@ -49,7 +49,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--checkpoint-every", type=int, default=5000, help="env steps between checkpoints (0 = only at the end)")
     p.add_argument("--keep-checkpoints", type=int, default=2, help="most recent checkpoints kept (default 2)")
     p.add_argument("--log-every", type=int, default=1000, help="env steps between log rows")
-    p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings; a larger --steps extends a finished run)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR")
     accept_negative_lists(p)

@@ -61,7 +61,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--log-every", type=int, default=1000)
     p.add_argument("--env", default=None, help="evaluation env id (default: the dataset's)")
     p.add_argument("--max-episode-steps", type=int, default=None, help="evaluation episode limit (default: the env's)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings; a larger --steps extends a finished run)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR")
     accept_negative_lists(p)

@@ -27,7 +27,13 @@ IPC file, and the flat arrays are built with one vectorized gather. HDF5's per-o
 lookups still cost ~0.1 ms per array per episode, so HDF5 datasets that offshift writes
 also carry ``data/offshift_flat.hdf5``, a read cache of the concatenated arrays that is
 used only while it matches ``main_data.hdf5`` byte for byte (size and CRC-32); see
-``_write_flat_index``.
+``_write_flat_index``. Datasets offshift did not write (Minari's ``DataCollector`` or
+``create_dataset_from_buffers``, downloads, any Arrow dataset) get the same flat file in a
+user-level cache instead, ``$OFFSHIFT_CACHE_DIR/minari/<hash of the real path>.hdf5``
+(default ``~/.cache/offshift/minari/``), written after the first episode-by-episode read
+and used while every storage file of the dataset keeps its size and mtime and
+``metadata.json`` its CRC-32; the dataset folder itself is never written. See
+:func:`cache_file`.
 
 What survives a round trip (load -> save -> load, either backend) bit-exactly: every
 array and dtype, per-episode metadata (seeds, options, collector statistics; kept in
@@ -41,12 +47,14 @@ go to ``data/offshift_extras.hdf5``, a side file that Minari ignores.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import warnings
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -60,6 +68,8 @@ METADATA_FILE = "metadata.json"
 HDF5_FILE = "main_data.hdf5"
 EXTRAS_FILE = "offshift_extras.hdf5"
 FLAT_FILE = "offshift_flat.hdf5"
+CACHE_ENV = "OFFSHIFT_CACHE_DIR"
+_CACHE_FORMAT = 1  # bump when the user cache's layout or meaning changes: old files then miss
 NAMESPACE_FILE = "namespace_metadata.json"
 INFO_PREFIX = "minari/infos/"
 # metadata.json keys offshift computes or maps to DatasetMeta fields; the rest pass through.
@@ -130,12 +140,17 @@ def data_path_of(folder: str | os.PathLike[str]) -> Path | None:
 
 # -- loading ---------------------------------------------------------------------------
 def load_minari(
-    dataset_id: str, *, root: str | os.PathLike[str] | None = None, allow_nonfinite: bool = False
+    dataset_id: str,
+    *,
+    root: str | os.PathLike[str] | None = None,
+    allow_nonfinite: bool = False,
+    cache: bool = True,
 ) -> Transitions:
     """Load Minari dataset ``dataset_id`` from the local root (downloading it through Minari if absent).
 
     Offline, a dataset that is not local raises one :class:`DatasetError` sentence that
-    says how to build one or where to point ``MINARI_DATASETS_PATH``.
+    says how to build one or where to point ``MINARI_DATASETS_PATH``. ``cache=False``
+    neither reads nor writes the user-level read cache (see :func:`cache_file`).
     """
     check_dataset_id(dataset_id)
     base = Path(root) if root is not None else minari_root()
@@ -144,7 +159,7 @@ def load_minari(
         if root is not None:
             raise DatasetError(f"Minari dataset '{dataset_id}' not found under {base}")
         _download(dataset_id, base)
-    return load_minari_folder(folder, allow_nonfinite=allow_nonfinite)
+    return load_minari_folder(folder, allow_nonfinite=allow_nonfinite, cache=cache)
 
 
 def _download(dataset_id: str, base: Path) -> None:
@@ -175,6 +190,20 @@ def _download(dataset_id: str, base: Path) -> None:
 
 
 @dataclass
+class _Loaded:
+    """What a reader gives :func:`load_minari_folder`: the episode content, flattened."""
+
+    arrays: dict[str, np.ndarray]
+    """observations, next_observations, episode_starts, actions, rewards, terminations, truncations."""
+    metadata: list[dict[str, Any]]
+    """Per-episode metadata (seed, options, ...), encoded (:func:`~offshift.data._hdf5.encode_value`)."""
+    infos: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """Info path -> (values concatenated over episodes, rows per episode), in storage order."""
+    obs_rows: np.ndarray | None = None
+    """The concatenated T+1 observation rows, when the reader had them (to write a cache)."""
+
+
+@dataclass
 class _Episodes:
     """Per-episode arrays as stored (observations have T+1 rows)."""
 
@@ -187,15 +216,31 @@ class _Episodes:
     infos: dict[str, list[np.ndarray]] = field(default_factory=dict)
 
 
-def load_minari_folder(folder: str | os.PathLike[str], *, allow_nonfinite: bool = False) -> Transitions:
-    """Load the Minari dataset stored in ``folder`` (``<root>/<id>`` or its ``data/``)."""
+def load_minari_folder(
+    folder: str | os.PathLike[str], *, allow_nonfinite: bool = False, cache: bool = True
+) -> Transitions:
+    """Load the Minari dataset stored in ``folder`` (``<root>/<id>`` or its ``data/``).
+
+    Where the episodes come from, fastest first: the in-folder flat index of a dataset
+    offshift wrote (HDF5), the user-level cache (:func:`cache_file`; skipped with
+    ``cache=False`` or ``OFFSHIFT_CACHE_DIR=off``), else one read per episode, after
+    which the user-level cache is written. All three give bit-identical results.
+    """
     folder = Path(folder)
     data_path = data_path_of(folder)
     if data_path is None:
         raise DatasetError(f"{folder}: not a Minari dataset folder (no {METADATA_FILE} in it or in data/)")
     meta_file = data_path / METADATA_FILE
+    dest = cache_file(data_path) if cache else None
+    files = None
+    if dest is not None:
+        try:  # stat before reading anything: a change made while we read then shows on the next load
+            files = _source_files(data_path)
+        except OSError:
+            dest = None
     try:
-        raw = json.loads(meta_file.read_text())
+        text = meta_file.read_bytes()
+        raw = json.loads(text)
     except (OSError, ValueError) as exc:
         raise DatasetError(f"{meta_file}: cannot read Minari metadata ({exc})") from None
     if not isinstance(raw, dict):
@@ -211,16 +256,24 @@ def load_minari_folder(folder: str | os.PathLike[str], *, allow_nonfinite: bool 
     except (KeyError, TypeError, ValueError):
         raise DatasetError(f"{meta_file}: field 'total_episodes' is missing or not an integer") from None
 
-    if fmt == "hdf5":
-        where = data_path / HDF5_FILE
-        fast = _read_flat_index(data_path, total)
-        eps, arrays = fast if fast is not None else _read_hdf5_episodes(where, total)
-    elif fmt in ("arrow", "parquet"):
-        where = data_path
-        eps = _read_arrow_episodes(data_path, total, fmt, obs_space, act_space)
-        arrays = _flatten(eps, str(where))
-    else:
+    if fmt not in ("hdf5", "arrow", "parquet"):
         raise DatasetError(f"{meta_file}: field 'data_format' is '{fmt}', expected one of hdf5, arrow, parquet")
+    where = data_path / HDF5_FILE if fmt == "hdf5" else data_path
+    loaded = _read_flat_index(data_path, total) if fmt == "hdf5" else None
+    identity = None
+    if loaded is None and dest is not None and files is not None:
+        identity = _identity_text(files, text)
+        real = os.path.realpath(data_path)
+        loaded = _read_flat(dest, total, lambda f: _cache_matches(f, real, identity))
+    if loaded is None:
+        if fmt == "hdf5":
+            loaded = _read_hdf5_episodes(where, total)
+        else:
+            eps = _read_arrow_episodes(data_path, total, fmt, obs_space, act_space)
+            loaded = _loaded(eps, str(where))
+        if dest is not None and files is not None and identity is not None:
+            _write_user_cache(dest, data_path, files, identity, loaded)
+    arrays = loaded.arrays
     if "total_steps" in raw and int(raw["total_steps"]) != len(arrays["rewards"]):
         raise DatasetError(
             f"{meta_file}: field 'total_steps' says {raw['total_steps']} but the episodes hold "
@@ -229,9 +282,8 @@ def load_minari_folder(folder: str | os.PathLike[str], *, allow_nonfinite: bool 
     extras: dict[str, np.ndarray] = {}
     info_rows: dict[str, Any] = {}
     lengths = np.diff(np.append(arrays["episode_starts"], len(arrays["rewards"])))
-    for path, parts in eps.infos.items():
-        extras[INFO_PREFIX + path] = np.concatenate(parts) if len(parts) > 1 else np.array(parts[0])
-        rows = np.array([len(p) for p in parts], dtype=np.int64)
+    for path, (values, rows) in loaded.infos.items():
+        extras[INFO_PREFIX + path] = values
         info_rows[path] = "obs" if np.array_equal(rows, lengths + 1) else "act" if np.array_equal(rows, lengths) else rows.tolist()
     side = data_path / EXTRAS_FILE
     if side.is_file():
@@ -242,8 +294,8 @@ def load_minari_folder(folder: str | os.PathLike[str], *, allow_nonfinite: bool 
     passthrough = {k: v for k, v in raw.items() if k not in _MANAGED_KEYS}
     if passthrough:
         attrs["minari_metadata"] = passthrough
-    if any(eps.metadata):
-        attrs["episodes"] = eps.metadata
+    if any(loaded.metadata):
+        attrs["episodes"] = loaded.metadata
     if info_rows:
         attrs["minari_infos"] = info_rows
     env_spec = raw.get("env_spec")
@@ -323,7 +375,7 @@ def _flatten_dict(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _read_hdf5_episodes(path: Path, total: int) -> tuple[_Episodes, dict[str, np.ndarray]]:
+def _read_hdf5_episodes(path: Path, total: int) -> _Loaded:
     import h5py
 
     from offshift.data._hdf5 import iter_datasets
@@ -362,15 +414,13 @@ def _read_hdf5_episodes(path: Path, total: int) -> tuple[_Episodes, dict[str, np
                     lacking = sorted(set(eps.infos) - seen)[0]
                     raise DatasetError(f"{path}: episode_{e} lacks info '{lacking}' that other episodes have")
             # flatten (copies) while the memory map is open; then drop the mapped views
-            arrays = _flatten(eps, str(path))
-            eps.infos = {k: [np.array(a) for a in v] for k, v in eps.infos.items()}
-            for key in _CORE_EP_KEYS:
-                setattr(eps, key, [])
+            loaded = _loaded(eps, str(path))
+            eps = _Episodes()
     except DatasetError:
         raise
     except (OSError, ValueError, TypeError) as exc:
         raise DatasetError(f"{path}: cannot read HDF5 data, the file may be truncated or damaged ({exc})") from None
-    return eps, arrays
+    return loaded
 
 
 def _read_arrow_episodes(data_path: Path, total: int, fmt: str, obs_space: Any, act_space: Any) -> _Episodes:
@@ -470,8 +520,18 @@ def _arrow_infos(col: Any, prefix: str) -> dict[str, np.ndarray]:
     return out
 
 
-def _flatten(eps: _Episodes, where: str) -> dict[str, np.ndarray]:
-    """Per-episode arrays -> flat Transitions arrays (see the module docstring)."""
+def _loaded(eps: _Episodes, where: str) -> _Loaded:
+    """Per-episode arrays -> flat arrays, infos concatenated over episodes (all copies)."""
+    arrays, obs_rows = _flatten(eps, where)
+    infos = {
+        path: (np.concatenate(parts) if len(parts) > 1 else np.array(parts[0]), np.array([len(p) for p in parts], np.int64))
+        for path, parts in eps.infos.items()
+    }
+    return _Loaded(arrays=arrays, metadata=eps.metadata, infos=infos, obs_rows=obs_rows)
+
+
+def _flatten(eps: _Episodes, where: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per-episode arrays -> flat Transitions arrays (see the module docstring) and the T+1 rows."""
     n_eps = len(eps.rewards)
     lengths = np.array([len(r) for r in eps.rewards], dtype=np.int64)
     for e in range(n_eps):
@@ -489,9 +549,7 @@ def _flatten(eps: _Episodes, where: str) -> dict[str, np.ndarray]:
                     f"{where}: episode {e} field '{key}' has {len(getattr(eps, key)[e])} rows, expected {t} "
                     "(the number of rewards)"
                 )
-    return flatten_episodes(
-        eps.observations, eps.actions, eps.rewards, eps.terminations, eps.truncations, lengths=lengths
-    )
+    return _flatten_rows(eps.observations, eps.actions, eps.rewards, eps.terminations, eps.truncations, lengths)
 
 
 def flatten_episodes(
@@ -506,14 +564,26 @@ def flatten_episodes(
     """Episodes with T+1 observations each -> flat arrays with aligned next_observations."""
     if lengths is None:
         lengths = np.array([len(r) for r in rewards], dtype=np.int64)
+    return _flatten_rows(observations, actions, rewards, terminations, truncations, lengths)[0]
+
+
+def _flatten_rows(
+    observations: list[np.ndarray],
+    actions: list[np.ndarray],
+    rewards: list[np.ndarray],
+    terminations: list[np.ndarray],
+    truncations: list[np.ndarray],
+    lengths: np.ndarray,
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
     obs_rows = np.concatenate(observations) if observations else np.zeros((0,))
-    return {
+    arrays = {
         **_gather(obs_rows, lengths),
         "actions": np.concatenate(actions) if actions else np.zeros((0,)),
         "rewards": np.concatenate(rewards) if rewards else np.zeros((0,)),
         "terminations": _bool(np.concatenate(terminations)) if terminations else np.zeros(0, bool),
         "truncations": _bool(np.concatenate(truncations)) if truncations else np.zeros(0, bool),
     }
+    return arrays, obs_rows
 
 
 def _gather(obs_rows: np.ndarray, lengths: np.ndarray) -> dict[str, np.ndarray]:
