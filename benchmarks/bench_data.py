@@ -4,7 +4,9 @@ Builds a Hopper-shaped dataset (obs 11, act 3, float32; 1000-step episodes, some
 with a termination) of ``--transitions`` rows, once as a D4RL file and once as Minari datasets
 (HDF5 and Arrow backends) in a temporary folder, and prints:
 
-* load time of each format through offshift;
+* load time of each format through offshift; for datasets offshift did not write (the one
+  Minari's ``create_dataset_from_buffers`` wrote, and Arrow) both the first load (one read
+  per episode, then the user-level read cache is written) and a later load (cache hit);
 * relabel-and-write time (load -> relabel -> save, as ``offshift relabel`` does);
 * each divided by the physical limit: reading (or reading and writing) the same flat arrays
   with plain h5py;
@@ -12,7 +14,8 @@ with a termination) of ``--transitions`` rows, once as a D4RL file and once as M
   rows (it is slow, so it runs on a smaller copy by default), next to offshift on the same.
 
 Run: ``python benchmarks/bench_data.py [--transitions 1000000] [--repeat 3]``. Timings are
-wall-clock, best of ``--repeat``; the page cache is warm (every file was just written).
+wall-clock, best of ``--repeat``; the page cache is warm (every file was just written). The
+read cache goes to a folder inside the work folder (``OFFSHIFT_CACHE_DIR``), not ~/.cache.
 """
 
 from __future__ import annotations
@@ -79,13 +82,35 @@ def write_with_minari(data, dataset_id: str) -> None:
             action_space=gym.spaces.Box(-1, 1, (3,), np.float32), data_format="hdf5")
 
 
-def best(fn, repeat: int) -> float:
+def best(fn, repeat: int, setup=None) -> float:
     times = []
     for _ in range(repeat):
+        if setup is not None:
+            setup()
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
     return min(times)
+
+
+def settle(folder: Path) -> None:
+    """Backdate a just-written dataset's files, as if written a while ago: offshift does not cache
+    a source whose files changed in the last two seconds (their mtimes may not show a change yet)."""
+    t = time.time_ns() - 60 * 10**9
+    for p in folder.rglob("*"):
+        if p.is_file():
+            os.utime(p, ns=(t, t))
+
+
+def uncache(folder: Path):
+    """A setup that removes the dataset's user-level cache file, so the next load is a first load."""
+    from offshift.data.minari_io import cache_file
+
+    def go() -> None:
+        dest = cache_file(folder)
+        if dest is not None and dest.exists():
+            dest.unlink()
+    return go
 
 
 def main() -> None:
@@ -102,6 +127,7 @@ def main() -> None:
     tmp = Path(args.tmp or tempfile.mkdtemp(prefix="offshift-bench-"))
     tmp.mkdir(parents=True, exist_ok=True)
     os.environ["MINARI_DATASETS_PATH"] = str(tmp / "minari")
+    os.environ["OFFSHIFT_CACHE_DIR"] = str(tmp / "cache")
     try:
         run(args, tmp)
     finally:
@@ -158,26 +184,35 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     t_rw = best(relabel_write(lambda: load_d4rl(d4rl), lambda d, p: save_d4rl(d, p), tmp / "relabeled.hdf5"), rep)
     rows.append(("D4RL .hdf5", t, t_rw))
     root = Path(os.environ["MINARI_DATASETS_PATH"])
-    for name, fmt, did in (
-        ("Minari hdf5 *", "hdf5", "bench/hopper-like-v0"),
-        ("Minari hdf5", "hdf5", "bench/hopper-like-by-minari-v0"),
-        ("Minari arrow", "arrow", "bench/hopper-like-arrow-v0"),
+    for did in ("bench/hopper-like-by-minari-v0", "bench/hopper-like-arrow-v0"):
+        settle(root / did)
+    for name, fmt, did, first in (
+        ("Minari hdf5 *", "hdf5", "bench/hopper-like-v0", False),
+        ("Minari hdf5 1st", "hdf5", "bench/hopper-like-by-minari-v0", True),
+        ("Minari hdf5 2nd", "hdf5", "bench/hopper-like-by-minari-v0", False),
+        ("Minari arrow 1st", "arrow", "bench/hopper-like-arrow-v0", True),
+        ("Minari arrow 2nd", "arrow", "bench/hopper-like-arrow-v0", False),
     ):
-        t = best(lambda: load_minari(did), rep)
+        setup = uncache(root / did) if first else None
+        if not first:
+            load_minari(did)  # make sure the cache exists
+        t = best(lambda: load_minari(did), rep, setup)
         t_rw = best(relabel_write(lambda: load_minari(did),
                                   lambda d, p: save_minari(d, "bench/out-v0", data_format=fmt),
-                                  root / "bench/out-v0"), rep)
+                                  root / "bench/out-v0"), rep, setup)
         rows.append((name, t, t_rw))
 
     episodes = data.num_episodes
     print(f"{n} transitions, {episodes} episodes, {mb:.0f} MB of arrays (obs 11, act 3, float32)")
     print(f"physical limit (raw h5py, flat arrays): read {t_raw_r:.3f} s, read+write {t_raw_rw:.3f} s")
-    print(f"{'format':<14}{'load s':>9}{'x raw read':>12}{'relabel+write s':>17}{'x raw r+w':>11}")
+    print(f"{'format':<18}{'load s':>9}{'x raw read':>12}{'relabel+write s':>17}{'x raw r+w':>11}")
     for name, tl, trw in rows:
-        print(f"{name:<14}{tl:>9.3f}{tl / t_raw_r:>12.1f}{trw:>17.3f}{trw / t_raw_rw:>11.1f}")
-    print("* written by offshift: loads through its flat index (offshift_flat.hdf5). The plain 'Minari hdf5' row\n"
-          "  was written by Minari's create_dataset_from_buffers and is read episode by episode; every\n"
-          "  relabel+write writes Minari's layout (plus the index for hdf5).")
+        print(f"{name:<18}{tl:>9.3f}{tl / t_raw_r:>12.1f}{trw:>17.3f}{trw / t_raw_rw:>11.1f}")
+    print("* written by offshift: loads through its in-folder flat index (offshift_flat.hdf5). The other\n"
+          "  'Minari hdf5' rows were written by Minari's create_dataset_from_buffers: '1st' reads it episode\n"
+          "  by episode and writes offshift's user-level read cache ($OFFSHIFT_CACHE_DIR/minari), '2nd' loads\n"
+          "  through that cache (so do the Arrow rows); every relabel+write writes Minari's layout (plus the\n"
+          "  in-folder index for hdf5).")
 
     m = min(args.minari_api_transitions, n)
     if m > 0:
@@ -196,6 +231,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
                 write_with_minari(small, did)  # no offshift index: the episode-by-episode path
             else:
                 save_minari(small.replace(meta=small.meta.replace(dataset_id=did)), did, data_format=fmt)
+            settle(root / did)
 
             def api(did=did):
                 with warnings.catch_warnings():
@@ -207,9 +243,11 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
                 return obs, nxt, np.concatenate([e.actions for e in eps]), np.concatenate([e.rewards for e in eps])
 
             t_api = best(api, 1)
+            t_first = best(lambda did=did: load_minari(did), rep, uncache(root / did))
             t_off = best(lambda did=did: load_minari(did), rep)
             print(f"Minari {fmt} per-episode API on {m} transitions ({small.num_episodes} episodes): {t_api:.3f} s; "
-                  f"offshift load: {t_off:.3f} s ({t_api / t_off:.1f}x faster)")
+                  f"offshift first load: {t_first:.3f} s ({t_api / t_first:.1f}x faster), "
+                  f"cached: {t_off:.3f} s ({t_api / t_off:.1f}x faster)")
 
 
 if __name__ == "__main__":

@@ -605,6 +605,7 @@ class Trainer:
         state = {
             "format": CHECKPOINT_FORMAT,
             "key": self.key,
+            "group_key": self.templates[0].group_key,  # the records' key (the checkpoint's leaves out --steps)
             "step": self.step,
             "agent": agent_state,
             "buffer": self.buffer.state_dict(include_data=self.collector is not None),

@@ -1,4 +1,4 @@
-"""Shared test set-up: one torch thread, a private Minari root per test."""
+"""Shared test set-up: one torch thread, a private Minari root and offshift cache per test."""
 
 from __future__ import annotations
 
@@ -13,6 +13,14 @@ def minari_root(tmp_path_factory, monkeypatch):
     """Point MINARI_DATASETS_PATH at a fresh folder so no test sees or writes the user's datasets."""
     root = tmp_path_factory.mktemp("minari_root")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return root
+
+
+@pytest.fixture(autouse=True)
+def offshift_cache(tmp_path_factory, monkeypatch):
+    """Point OFFSHIFT_CACHE_DIR at a fresh folder so no test reads or writes the user's ~/.cache."""
+    root = tmp_path_factory.mktemp("offshift_cache")
+    monkeypatch.setenv("OFFSHIFT_CACHE_DIR", str(root))
     return root
 
 

@@ -420,7 +420,8 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
             r = json.loads(rp.read_text())
         except (OSError, ValueError):
             continue
-        if r.get("group_key") == state.get("key"):
+        # checkpoints name their records' group key; older ones only had the (then equal) key
+        if r.get("group_key") in (state.get("group_key", state.get("key")), state.get("key")):
             record = r
             break
     if record is None:

@@ -50,6 +50,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 import warnings
 import zlib
 from dataclasses import dataclass, field
@@ -725,7 +726,7 @@ def save_minari(
                 _write_side_extras(data_dir / EXTRAS_FILE, side)
             _write_metadata(data, dataset_id, data_dir, data_format, obs_json, act_json)
             if verify:
-                back = load_minari_folder(tmp, allow_nonfinite=True)
+                back = load_minari_folder(tmp, allow_nonfinite=True, cache=False)  # tmp: nothing to cache
                 if back.checksum() != data.checksum():
                     raise DatasetError(f"{dest}: verification failed, the written dataset reads back differently")
     except FileExistsError:
@@ -857,58 +858,213 @@ def _write_flat_index(
     data: Transitions, data_dir: Path, obs_rows: np.ndarray, ep_meta: list[dict[str, Any]],
     infos: Mapping[str, list[np.ndarray]],
 ) -> None:
-    import h5py
-
     main = data_dir / HDF5_FILE
     st = main.stat()
-    with h5py.File(data_dir / FLAT_FILE, "w") as f:
-        f.attrs["main_size"] = st.st_size
-        f.attrs["main_mtime_ns"] = st.st_mtime_ns
-        f.attrs["main_crc32"] = _crc32(main)
+    stamp = {"main_size": st.st_size, "main_mtime_ns": st.st_mtime_ns, "main_crc32": _crc32(main)}
+    columns = {k: getattr(data, k) for k in ("actions", "rewards", "terminations", "truncations")}
+    flat_infos = {p: (np.concatenate(parts), np.array([len(x) for x in parts], np.int64)) for p, parts in infos.items()}
+    _write_flat(data_dir / FLAT_FILE, obs_rows, data.episode_lengths, columns, ep_meta, flat_infos, stamp)
+
+
+def _read_flat_index(data_path: Path, total: int) -> _Loaded | None:
+    """The in-folder flat index's content, or None when it is absent or does not match."""
+    main = data_path / HDF5_FILE
+    if not main.is_file():
+        return None
+    return _read_flat(data_path / FLAT_FILE, total, lambda f: _stamp_matches(f.attrs, main))
+
+
+# One flat file format serves both read caches (the in-folder index above and the user-level
+# cache below); only the stamp that says which source it stands for differs.
+_FLAT_COLUMNS = ("actions", "rewards", "terminations", "truncations")
+
+
+def _write_flat(
+    path: Path,
+    obs_rows: np.ndarray,
+    lengths: np.ndarray,
+    columns: Mapping[str, np.ndarray],
+    ep_meta: list[dict[str, Any]],
+    infos: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    stamp: Mapping[str, Any],
+    texts: Mapping[str, str] | None = None,
+) -> None:
+    """Write the flat arrays of a dataset's episodes; ``stamp`` -> attributes, ``texts`` -> string datasets."""
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        for k, v in stamp.items():
+            f.attrs[k] = v
+        for k, v in (texts or {}).items():
+            f.create_dataset(k, data=v, dtype=h5py.string_dtype())
         f.create_dataset("observation_rows", data=obs_rows)
-        for key in ("actions", "rewards", "terminations", "truncations"):
-            f.create_dataset(key, data=getattr(data, key))
-        f.create_dataset("lengths", data=data.episode_lengths)
+        for key in _FLAT_COLUMNS:
+            f.create_dataset(key, data=columns[key])
+        f.create_dataset("lengths", data=np.asarray(lengths, np.int64))
         f.create_dataset("episode_metadata", data=json.dumps(ep_meta, default=_json_default), dtype=h5py.string_dtype())
-        for path, parts in infos.items():
-            write_array(f.require_group("infos"), path.replace("/", "\\"), np.concatenate(parts))
-            f.require_group("info_rows").create_dataset(path.replace("/", "\\"), data=[len(x) for x in parts])
+        if infos:  # creation order kept, so extras come back in the order the source stores them
+            values_g = f.create_group("infos", track_order=True)
+            rows_g = f.create_group("info_rows", track_order=True)
+            for name, (values, rows) in infos.items():
+                write_array(values_g, name.replace("/", "\\"), values)
+                rows_g.create_dataset(name.replace("/", "\\"), data=np.asarray(rows, np.int64))
 
 
-def _read_flat_index(data_path: Path, total: int) -> tuple[_Episodes, dict[str, np.ndarray]] | None:
-    """The flat index's episodes and arrays, or None when it is absent or does not match."""
+def _read_flat(path: Path, total: int, accept: Callable[[Any], bool]) -> _Loaded | None:
+    """A flat file's content, or None when it is absent, not ``accept``-ed, damaged or inconsistent."""
     import h5py
 
     from offshift.data._hdf5 import dataset_to_array
 
-    flat, main = data_path / FLAT_FILE, data_path / HDF5_FILE
-    if not flat.is_file() or not main.is_file():
+    if not path.is_file():
         return None
     try:
-        with h5py.File(flat, "r") as f:
-            if not _stamp_matches(f.attrs, main):
+        with h5py.File(path, "r") as f, FastReader(path, f) as fast:
+            if not accept(f):
                 return None
             lengths = f["lengths"][()]
-            if len(lengths) != total:
+            if lengths.shape != (total,) or np.any(lengths < 1):
                 return None
-            cols = {k: f[k][()] for k in ("observation_rows", "actions", "rewards", "terminations", "truncations")}
-            eps = _Episodes(metadata=json.loads(dataset_to_array(f["episode_metadata"])[()]))
-            for name in f.get("infos", {}):
-                rows = f["info_rows"][name][()]
-                bounds = np.concatenate([[0], np.cumsum(rows)])
-                arr = dataset_to_array(f["infos"][name])
-                eps.infos[name.replace("\\", "/")] = [arr[bounds[i] : bounds[i + 1]] for i in range(len(rows))]
-    except (OSError, KeyError, ValueError, TypeError):
+            n = int(lengths.sum())
+            cols = {k: f[k][()] for k in _FLAT_COLUMNS}
+            metadata = json.loads(dataset_to_array(f["episode_metadata"])[()])
+            infos: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+            if "infos" in f:
+                for name, ds in f["infos"].items():
+                    rows = f["info_rows"][name][()]
+                    infos[name.replace("\\", "/")] = (dataset_to_array(ds), rows.astype(np.int64))
+            obs = f["observation_rows"]
+            if (
+                any(len(cols[k]) != n for k in _FLAT_COLUMNS)
+                or obs.ndim == 0
+                or len(obs) != n + total
+                or not isinstance(metadata, list)
+                or len(metadata) != total
+                or any(rows.shape != (total,) or int(rows.sum()) != len(values) for values, rows in infos.values())
+            ):
+                return None
+            # gather straight from the memory-mapped rows (one copy less than reading them first)
+            arrays = _gather(fast.read(obs.id), lengths)
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError):
         return None  # a damaged cache is not an error: read the episodes instead
-    n = int(lengths.sum())
-    if any(len(cols[k]) != n for k in ("actions", "rewards", "terminations", "truncations")) or len(
-        cols["observation_rows"]
-    ) != n + len(lengths) or np.any(lengths < 1):
-        return None
-    arrays = _gather(cols["observation_rows"], lengths)
     arrays.update({k: cols[k] for k in ("actions", "rewards")})
     arrays.update({k: _bool(cols[k]) for k in ("terminations", "truncations")})
-    return eps, arrays
+    return _Loaded(arrays=arrays, metadata=metadata, infos=infos)
+
+
+# -- the user-level read cache: the flat file for datasets offshift did not write -----------------
+# A dataset written by Minari (or downloaded, or any Arrow dataset) has no in-folder index, and
+# offshift never writes into a dataset it did not create. After the first episode-by-episode
+# read, the flat file goes to the user's cache folder instead, keyed by a hash of the dataset's
+# real path and stamped with the identity of every file under its data/ folder (relative path,
+# size, mtime_ns) plus the CRC-32 of metadata.json. A load uses it only when the identity
+# matches exactly; anything else (a changed, added or removed file, a damaged cache) falls back
+# to reading the episodes and rewrites it. A change that keeps a file's size and mtime_ns is
+# not seen (as for make or rsync's quick check); metadata.json is also compared by content.
+# File systems stamp mtimes from a coarse clock (a few ms; 1-2 s on some), so a file changed
+# again right after it was stamped can keep its mtime: as git does with "racy" index entries,
+# no cache is written for a source with a file modified in the last _RACY_NS (the next load
+# writes it).
+_RACY_NS = 2_000_000_000
+def cache_dir() -> Path | None:
+    """Folder of the user-level Minari read cache: ``$OFFSHIFT_CACHE_DIR/minari``, or None when off.
+
+    ``OFFSHIFT_CACHE_DIR`` names offshift's cache root (default ``$XDG_CACHE_HOME/offshift``,
+    i.e. ``~/.cache/offshift``); the value ``off`` disables the cache.
+    """
+    value = os.environ.get(CACHE_ENV, "").strip()
+    if value.lower() == "off":
+        return None
+    if value:
+        return Path(value).expanduser() / "minari"
+    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
+    try:
+        base = Path(xdg) if xdg else Path.home() / ".cache"
+    except RuntimeError:  # no home folder to put it in
+        return None
+    return base / "offshift" / "minari"
+
+
+def cache_file(folder: str | os.PathLike[str]) -> Path | None:
+    """The user-level cache file of the Minari dataset in ``folder`` (None when the cache is off).
+
+    It may not exist yet. Deleting it (or the whole cache folder) is always safe.
+    """
+    root = cache_dir()
+    if root is None:
+        return None
+    data_path = data_path_of(folder) or Path(folder)
+    key = hashlib.sha256(os.path.realpath(data_path).encode("utf-8", "surrogateescape")).hexdigest()[:32]
+    return root / f"{key}.hdf5"
+
+
+def _source_files(data_path: Path) -> list[list[Any]]:
+    """``[relative path, size, mtime_ns]`` of every file under ``data_path``, sorted (symlinks followed)."""
+    out: list[list[Any]] = []
+
+    def walk(folder: str, rel: str, depth: int) -> None:
+        with os.scandir(folder) as it:
+            entries = sorted(it, key=lambda e: e.name)
+        for entry in entries:
+            name = rel + entry.name
+            if depth < 4 and entry.is_dir():
+                walk(entry.path, name + "/", depth + 1)
+            else:
+                st = entry.stat()
+                out.append([name, st.st_size, st.st_mtime_ns])
+
+    walk(os.fspath(data_path), "", 0)
+    return out
+
+
+def _identity_text(files: list[list[Any]], metadata_bytes: bytes) -> str:
+    return json.dumps({"files": files, "metadata_crc32": zlib.crc32(metadata_bytes)}, separators=(",", ":"))
+
+
+def _cache_matches(f: Any, real: str, identity: str) -> bool:
+    from offshift.data._hdf5 import dataset_to_array
+
+    if f.attrs.get("cache_format") != _CACHE_FORMAT or f.attrs.get("source_path") != real:
+        return False
+    stored = dataset_to_array(f["source_identity"])[()]
+    return (stored.decode() if isinstance(stored, bytes) else stored) == identity
+
+
+def _cacheable(loaded: _Loaded) -> bool:
+    """Only what HDF5 stores and gives back bit-exactly with the same dtype (no object/str arrays)."""
+    if loaded.obs_rows is None:
+        return False
+    arrays = [loaded.obs_rows, *(loaded.arrays[k] for k in _FLAT_COLUMNS)]
+    arrays += [values for values, _ in loaded.infos.values()]
+    names_ok = all("\\" not in p and all(part not in ("", ".") for part in p.split("/")) for p in loaded.infos)
+    return names_ok and all(a.dtype.kind in "biufcS" for a in arrays)
+
+
+def _write_user_cache(dest: Path, data_path: Path, files: list[list[Any]], identity: str, loaded: _Loaded) -> None:
+    """Write ``loaded`` to the user-level cache ``dest`` atomically; a failure only warns."""
+    if not _cacheable(loaded) or not len(loaded.arrays["rewards"]):
+        return
+    assert loaded.obs_rows is not None
+    try:
+        if _source_files(data_path) != files:
+            return  # the source changed while it was read: the next load reads it again
+        now = time.time_ns()
+        if any(abs(now - mtime) < _RACY_NS for _, _, mtime in files):
+            return  # just written: a same-size change within the clock's tick would go unseen
+        lengths = np.diff(np.append(loaded.arrays["episode_starts"], len(loaded.arrays["rewards"])))
+        stamp = {"cache_format": _CACHE_FORMAT, "source_path": os.path.realpath(data_path)}
+        with atomic_path(dest, overwrite=True) as tmp:
+            _write_flat(tmp, loaded.obs_rows, lengths, loaded.arrays, loaded.metadata, loaded.infos, stamp,
+                        texts={"source_identity": identity})
+            with open(tmp, "rb") as fh:  # on disk before the rename makes it visible
+                os.fsync(fh.fileno())
+    except (OSError, ValueError, TypeError, KeyError, RuntimeError) as exc:
+        warnings.warn(
+            f"{dest}: cannot write offshift's Minari read cache ({type(exc).__name__}: {exc}); loading works "
+            f"but stays slow. Set {CACHE_ENV} to a writable folder, or to 'off'",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def _write_arrow(data: Transitions, data_dir: Path, obs_json: str, act_json: str) -> dict[str, np.ndarray]:
@@ -1047,7 +1203,10 @@ def _json_default(obj: Any) -> Any:
 
 
 __all__ = [
+    "CACHE_ENV",
     "DATA_FORMATS",
+    "cache_dir",
+    "cache_file",
     "check_dataset_id",
     "data_path_of",
     "episode_observations",
