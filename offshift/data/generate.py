@@ -339,19 +339,7 @@ def generate(
     }
     if card.segments:
         attrs["segments"] = seg_rows
-    meta = DatasetMeta(
-        dataset_id=card.dataset_id,
-        env_id=card.env_id,
-        env_spec=env_spec,
-        observation_space=serialize_space(stored_obs_space),
-        action_space=serialize_space(act_space),
-        ref_min_score=card.ref_min_score,
-        ref_max_score=card.ref_max_score,
-        ref_source=card.ref_source,
-        source=f"card:{card.name}",
-        provenance=(step,),
-        attrs=attrs,
-    )
+    meta = _card_meta(card, env_spec, serialize_space(stored_obs_space), serialize_space(act_space), step, attrs)
     return Transitions.validated(where=str(card.path), meta=meta, **arrays)
 
 
@@ -546,18 +534,9 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
         "offshift_version": __version__,
         **_versions(),
     }
-    meta = DatasetMeta(
-        dataset_id=card.dataset_id,
-        env_id=card.env_id,
-        env_spec=env_spec,
-        observation_space=serialize_space(stored_obs_space),
-        action_space=serialize_space(act_space),
-        ref_min_score=card.ref_min_score,
-        ref_max_score=card.ref_max_score,
-        ref_source=card.ref_source,
-        source=f"card:{card.name}",
-        provenance=(step,),
-        attrs={
+    meta = _card_meta(
+        card, env_spec, serialize_space(stored_obs_space), serialize_space(act_space), step,
+        {
             "episodes": eps.meta,
             "minari_metadata": {
                 "algorithm_name": f"offshift card {card.name}: replay buffer of {record.get('algorithm')} "
@@ -568,6 +547,24 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
         },
     )
     return Transitions.validated(where=where, meta=meta, **arrays)
+
+
+def _card_meta(card: DatasetCard, env_spec: str | None, obs_space: str, act_space: str,
+               step: dict[str, Any], attrs: dict[str, Any]) -> DatasetMeta:
+    """The metadata every dataset built from a card carries (ids, spaces, references, provenance)."""
+    return DatasetMeta(
+        dataset_id=card.dataset_id,
+        env_id=card.env_id,
+        env_spec=env_spec,
+        observation_space=obs_space,
+        action_space=act_space,
+        ref_min_score=card.ref_min_score,
+        ref_max_score=card.ref_max_score,
+        ref_source=card.ref_source,
+        source=f"card:{card.name}",
+        provenance=(step,),
+        attrs=attrs,
+    )
 
 
 def check_checksum(card: DatasetCard, data: Transitions) -> str:
