@@ -355,7 +355,7 @@ def plot_curves(records: Sequence[RunRecord], path: Path) -> None:
                 vals.append((np.mean(pts), np.std(pts) / max(1, math.sqrt(len(pts)))))
             m = np.array([v[0] for v in vals])
             se = np.array([v[1] for v in vals])
-            ax.plot(steps, m, label=f"b={label}")
+            ax.plot(steps, m, marker="o", markersize=3, label=f"b={label}")
             ax.fill_between(steps, m - se, m + se, alpha=0.2)
         ax.set_title(" · ".join(group[:2]) + f"\n{group[3]}", fontsize=8)
         ax.set_xlabel("update step", fontsize=8)
