@@ -312,27 +312,10 @@ class BCQ:
         return {"vae": self.vae_optimizer, "critic": self.critic_optimizer, "actor": self.actor_optimizer}
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "algo": "bcq",
-            "members": self.members,
-            "config": C.config_state(self.config),
-            "modules": {k: v.state_dict() for k, v in self._modules().items()},
-            "optimizers": {k: v.state_dict() for k, v in self._optimizers().items()},
-            "generator": C.generator_state(self.generator),
-            "act_generator": C.generator_state(self.act_generator),
-            "num_updates": self.num_updates,
-        }
+        return C.agent_state(self, "bcq")
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        C.check_state_owner(state, "bcq", self.members)
-        for k, mod in self._modules().items():
-            mod.load_state_dict(state["modules"][k])
-        for k, opt in self._optimizers().items():
-            opt.load_state_dict(state["optimizers"][k])
-        C.set_generator_state(self.generator, state["generator"])
-        C.set_generator_state(self.act_generator, state["act_generator"])
-        self.num_updates = int(state["num_updates"])
-
+        C.load_agent_state(self, "bcq", state)
 
 def make(
     config: Config, spaces: Spaces, *, members: int, seed: int, device: str | torch.device = "cpu",

@@ -275,6 +275,33 @@ def check_state_owner(state: Mapping[str, Any], algo: str, members: int) -> None
                          f"not {algo} members={members}")
 
 
+def agent_state(agent: Any, algo: str) -> dict[str, Any]:
+    """The state both offline agents share: owner, config, ``agent._modules()``,
+    ``agent._optimizers()``, both generators and the update count."""
+    return {
+        "algo": algo,
+        "members": agent.members,
+        "config": config_state(agent.config),
+        "modules": {k: v.state_dict() for k, v in agent._modules().items()},
+        "optimizers": {k: v.state_dict() for k, v in agent._optimizers().items()},
+        "generator": generator_state(agent.generator),
+        "act_generator": generator_state(agent.act_generator),
+        "num_updates": agent.num_updates,
+    }
+
+
+def load_agent_state(agent: Any, algo: str, state: Mapping[str, Any]) -> None:
+    """Inverse of :func:`agent_state` (refuses another algorithm's or member count's state)."""
+    check_state_owner(state, algo, agent.members)
+    for k, mod in agent._modules().items():
+        mod.load_state_dict(state["modules"][k])
+    for k, opt in agent._optimizers().items():
+        opt.load_state_dict(state["optimizers"][k])
+    set_generator_state(agent.generator, state["generator"])
+    set_generator_state(agent.act_generator, state["act_generator"])
+    agent.num_updates = int(state["num_updates"])
+
+
 def generator_state(g: torch.Generator) -> torch.Tensor:
     return g.get_state().clone()
 

@@ -362,37 +362,20 @@ class CQL:
             "alpha": self.alpha_optimizer, "alpha_prime": self.alpha_prime_optimizer,
         }
 
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {"actor": self.actor, "critic": self.critic, "critic_target": self.critic_target}
+
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "algo": "cql",
-            "members": self.members,
-            "config": C.config_state(self.config),
-            "modules": {
-                "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "critic_target": self.critic_target.state_dict(),
-            },
-            "log_alpha": self.log_alpha.detach().clone(),
-            "log_alpha_prime": self.log_alpha_prime.detach().clone(),
-            "optimizers": {k: v.state_dict() for k, v in self._optimizers().items()},
-            "generator": C.generator_state(self.generator),
-            "act_generator": C.generator_state(self.act_generator),
-            "num_updates": self.num_updates,
-        }
+        state = C.agent_state(self, "cql")
+        state["log_alpha"] = self.log_alpha.detach().clone()
+        state["log_alpha_prime"] = self.log_alpha_prime.detach().clone()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        C.check_state_owner(state, "cql", self.members)
-        self.actor.load_state_dict(state["modules"]["actor"])
-        self.critic.load_state_dict(state["modules"]["critic"])
-        self.critic_target.load_state_dict(state["modules"]["critic_target"])
+        C.load_agent_state(self, "cql", state)
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
             self.log_alpha_prime.copy_(state["log_alpha_prime"])
-        for k, opt in self._optimizers().items():
-            opt.load_state_dict(state["optimizers"][k])
-        C.set_generator_state(self.generator, state["generator"])
-        C.set_generator_state(self.act_generator, state["act_generator"])
-        self.num_updates = int(state["num_updates"])
-
 
 def make(
     config: Config, spaces: Spaces, *, members: int, seed: int, device: str | torch.device = "cpu",
