@@ -52,6 +52,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pe.add_argument("--force", action="store_true", help="replace an existing --out")
     pe.set_defaults(func=run_export_policy)
 
+    ps = sub.add_parser("suite", help="make a D4RL-style suite (medium, expert, ...) from one TD3 run",
+                        description="Pick the expert (best evaluation) and medium (1/3 to 1/2 of the expert's return) "
+                                    "checkpoints of an `offshift online --algo td3` run, export both actors to "
+                                    "datasets/policies/, write the medium, expert, medium-replay, medium-expert, "
+                                    "imitate and imperfect cards (full size and -10k), and ship the -10k data with "
+                                    "checksums (rules: offshift/data/suite.py).")
+    ps.add_argument("run", metavar="RUN", help="the run's --out folder (eval.csv, checkpoints/, records/)")
+    ps.add_argument("--name", required=True, help="suite prefix, e.g. hopper (needs datasets/NAME-random.toml)")
+    ps.add_argument("--run-as", default=None, metavar="PATH",
+                    help="the run folder as the cards name it, relative to the project root (default runs/RUN_NAME)")
+    ps.add_argument("--train-command", default=None,
+                    help="the command that trained RUN, for the cards (default: read from RUN's run record)")
+    ps.add_argument("--expert-step", type=int, default=None, help="use this checkpoint as the expert")
+    ps.add_argument("--medium-step", type=int, default=None, help="use this checkpoint as the medium policy")
+    ps.add_argument("--no-ship", action="store_true", help="write cards and policies only; generate nothing")
+    ps.add_argument("--build-full", action="store_true",
+                    help="also generate the full-size cards once to write their checksums (1M steps each)")
+    ps.add_argument("--force", action="store_true", help="replace an existing suite's cards and policies")
+    ps.set_defaults(func=run_suite)
+
 
 def run_list(args: argparse.Namespace) -> int:
     import warnings
@@ -186,6 +206,16 @@ def run_build(args: argparse.Namespace) -> int:
         print(f"note: card {card.path} has no checksum; add: checksum = \"{data.checksum()}\"")
     if args.d4rl:
         print(f"wrote D4RL copy {args.d4rl}")
+    return 0
+
+
+def run_suite(args: argparse.Namespace) -> int:
+    from offshift.data.suite import write_suite
+
+    medium, expert, cards = write_suite(args.run, args.name, run_as=args.run_as, expert_step=args.expert_step,
+                                        medium_step=args.medium_step, ship=not args.no_ship,
+                                        build_full=args.build_full, force=args.force, command=args.train_command)
+    print(f"wrote {len(cards)} cards: " + ", ".join(p.stem for p in cards))
     return 0
 
 
