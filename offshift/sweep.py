@@ -296,7 +296,10 @@ def plan(spec: SweepSpec, results: str | os.PathLike[str]) -> tuple[list[Job], i
         else:
             g = key
         groups.setdefault(g, []).append(single)
-    for members in groups.values():
+    # Seed-major order: an interrupted sweep leaves every cell with the same number of seeds
+    # (a few seeds of everything) rather than every seed of the first cells.
+    ordered = sorted(groups.values(), key=lambda members: members[0]["seed"])  # stable within a seed
+    for members in ordered:
         todo.append(_job(members))
     return todo, skipped
 

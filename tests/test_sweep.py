@@ -179,3 +179,15 @@ def test_cli_address_without_ray_executor_is_refused(tmp_path, capsys):
     code, _, err = run_cli(["sweep", str(spec), "--results", str(tmp_path / "res"), "--address", "ray://h:10001",
                             "--dry-run"], capsys)
     assert_one_line_error(code, err, "sweep", "--executor ray")
+
+
+def test_plan_is_seed_major(tmp_path):
+    """Every cell gets seed 0 before any cell gets seed 1, so a cut-short sweep stays balanced."""
+    spec_path = tmp_path / "s.toml"
+    write_spec(spec_path, seeds=(0, 1, 2))
+    text = spec_path.read_text().replace('terminal_modes = ["plain"]', 'terminal_modes = ["plain", "absorbing"]')
+    spec_path.write_text(text)
+    jobs, _ = plan(load_spec(spec_path), tmp_path / "res")
+    assert len(jobs) == 6
+    assert [j.params["trainer"]["seed"] for j in jobs] == [0, 0, 1, 1, 2, 2]
+    assert [j.params["terminal_mode"] for j in jobs] == ["plain", "absorbing"] * 3
