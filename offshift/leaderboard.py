@@ -7,6 +7,11 @@ which). For every row: mean and IQM with 95% stratified-bootstrap percentile int
 and the probability that the row's shift improves on b = 0 in the same (task, algorithm,
 preset, terminal mode) group, with its interval (:mod:`offshift.stats`).
 
+With ``baseline=ALGO`` (``offshift leaderboard --baseline td3``) algorithms are compared
+instead: the tables group by (task, preset, terminal mode), and ``P(>base)`` is the
+probability that a run of the row beats a run of ALGO at b = 0 on the same task -- the
+question of the online comparisons (does RRS beat TD3 and the ensembles?).
+
 ``check`` is the regression test: a row whose mean falls below the reference row's lower
 interval bound has regressed (exit 1).
 """
@@ -51,6 +56,7 @@ CSV_FIELDS = (
     "p_improve_hi",
     "raw_return_mean",
     "steps",
+    "compared_with",
 )
 BOOTSTRAP_REPS = 10_000
 
@@ -115,6 +121,8 @@ class Row:
     mean: tuple[float, float, float]
     iqm: tuple[float, float, float]
     p_improve: tuple[float, float, float] | None
+    compared_with: str = "b=0"
+    """What ``p_improve`` compares against: ``b=0`` of the same algorithm, or ``ALGO b=0``."""
 
     def as_csv(self) -> dict[str, object]:
         k = self.key
@@ -139,6 +147,7 @@ class Row:
             "p_improve_hi": "" if p is None else _r(p[2], 3),
             "raw_return_mean": _r(float(self.raw_returns.mean())),
             "steps": self.steps,
+            "compared_with": self.compared_with,
         }
 
 
@@ -150,8 +159,22 @@ def _is_baseline(label: str) -> bool:
     return label in ("0", "0 (init)")
 
 
-def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS) -> tuple[list[Row], list[RunRecord]]:
-    """Aggregate completed records into rows; also return the records left out (not completed)."""
+def compare_group(key: RowKey, baseline: str | None = None) -> tuple[str, ...]:
+    """The rows a row is compared with: its (task, algorithm, preset, mode) group, or with a
+    baseline algorithm every algorithm on the same (task, preset, mode)."""
+    return key.group if baseline is None else (key.task, key.preset, key.terminal_mode)
+
+
+def _is_base_row(key: RowKey, baseline: str | None) -> bool:
+    return _is_baseline(key.shift) and (baseline is None or key.algorithm == baseline)
+
+
+def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS,
+               baseline: str | None = None) -> tuple[list[Row], list[RunRecord]]:
+    """Aggregate completed records into rows; also return the records left out (not completed).
+
+    ``baseline``: an algorithm whose b = 0 row every row of the same task is compared with.
+    """
     if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
         raise LeaderboardError(f"--reps (bootstrap replicates) must be an integer >= 1, got {reps!r}")
     cells: dict[RowKey, list[RunRecord]] = defaultdict(list)
@@ -176,7 +199,8 @@ def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS) -> t
     for key, recs in sorted(cells.items(), key=lambda kv: _sort_key(kv[0])):
         recs = sorted(recs, key=lambda r: r.seed)
         scores = scores_of[key]
-        base_key = next((k for k in scores_of if k.group == key.group and _is_baseline(k.shift)), None)
+        base_key = next((k for k in scores_of if compare_group(k, baseline) == compare_group(key, baseline)
+                         and _is_base_row(k, baseline)), None)
         p_imp = None
         if base_key is not None and base_key != key:
             p_imp = stats.probability_of_improvement_ci([scores], [scores_of[base_key]], reps=min(reps, 2000))
@@ -191,8 +215,12 @@ def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS) -> t
                 mean=stats.stratified_bootstrap([scores], stats.STATISTICS["mean"], reps=reps),
                 iqm=stats.stratified_bootstrap([scores], stats.STATISTICS["iqm"], reps=reps),
                 p_improve=p_imp,
+                compared_with="b=0" if baseline is None else f"{baseline} b=0",
             )
         )
+    if baseline is not None and not any(_is_base_row(r.key, baseline) for r in rows):
+        have = ", ".join(sorted({r.key.algorithm for r in rows}))
+        raise LeaderboardError(f"--baseline {baseline}: no completed b = 0 run of that algorithm (algorithms: {have})")
     return rows, skipped
 
 
@@ -218,7 +246,8 @@ def _fmt_ci(t: tuple[float, float, float]) -> str:
     return f"{t[0]:.1f} [{t[1]:.1f}, {t[2]:.1f}]"
 
 
-def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str], summary: str | None = None) -> str:
+def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str], summary: str | None = None,
+                  baseline: str | None = None) -> str:
     out = [f"# {title}", ""]
     for k, v in header.items():
         out.append(f"- **{k}**: {v}")
@@ -228,43 +257,57 @@ def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str],
     out += [
         "Score: final normalized score `100*(R - ref_min)/(ref_max - ref_min)` of the raw environment "
         "return (or the raw return where the metric says so), one value per seed. Intervals are 95% "
-        "stratified-bootstrap percentile intervals; `P(>0)` is the probability that a run with this "
-        "shift beats a run with b = 0 in the same group (0.5 = no difference).",
+        "stratified-bootstrap percentile intervals; "
+        + ("`P(>0)` is the probability that a run with this shift beats a run with b = 0 in the same group "
+           "(0.5 = no difference)." if baseline is None else
+           f"`P(>base)` is the probability that a run of this row beats a run of {baseline} with b = 0 on the "
+           "same task (0.5 = no difference)."),
         "",
     ]
-    groups: dict[tuple[str, str, str, str], list[Row]] = defaultdict(list)
+    groups: dict[tuple[str, ...], list[Row]] = defaultdict(list)
     for row in rows:
-        groups[row.key.group].append(row)
-    for (task, algo, preset, mode), grp in groups.items():
-        out.append(f"## {task} · {algo} · preset {preset} · terminal mode {mode}")
-        out.append("")
-        out.append("| shift | seeds | mean | IQM | P(>0) | raw return | metric |")
-        out.append("|---|---|---|---|---|---|---|")
+        groups[compare_group(row.key, baseline)].append(row)
+    p_head = "P(>0)" if baseline is None else "P(>base)"
+    for group, grp in groups.items():
+        if baseline is None:
+            task, algo, preset, mode = group
+            out += [f"## {task} · {algo} · preset {preset} · terminal mode {mode}", "",
+                    f"| shift | seeds | mean | IQM | {p_head} | raw return | metric |", "|---|---|---|---|---|---|---|"]
+        else:
+            task, preset, mode = group
+            out += [f"## {task} · preset {preset} · terminal mode {mode}", "",
+                    f"| algorithm | shift | seeds | mean | IQM | {p_head} | raw return | metric |",
+                    "|---|---|---|---|---|---|---|---|"]
         best = max(grp, key=lambda r: r.iqm[0])
         for row in grp:
             p = "—" if row.p_improve is None else f"{row.p_improve[0]:.2f} [{row.p_improve[1]:.2f}, {row.p_improve[2]:.2f}]"
-            name = f"**{row.key.shift}**" if row is best and len(grp) > 1 else row.key.shift
+            cells = [row.key.shift] if baseline is None else [row.key.algorithm, row.key.shift]
+            if row is best and len(grp) > 1:
+                cells = [f"**{c}**" for c in cells]
             out.append(
-                f"| {name} | {len(row.seeds)} | {_fmt_ci(row.mean)} | {_fmt_ci(row.iqm)} | {p} | "
+                f"| {' | '.join(cells)} | {len(row.seeds)} | {_fmt_ci(row.mean)} | {_fmt_ci(row.iqm)} | {p} | "
                 f"{row.raw_returns.mean():.1f} | {row.metric} |"
             )
         out.append("")
-        out.append(verdict(grp))
+        out.append(verdict(grp, baseline))
         out.append("")
     return "\n".join(out)
 
 
-def verdict(grp: Sequence[Row]) -> str:
-    """One plain sentence per group: which shifts beat b = 0 with intervals that exclude 0.5."""
-    base = next((r for r in grp if _is_baseline(r.key.shift)), None)
+def verdict(grp: Sequence[Row], baseline: str | None = None) -> str:
+    """One plain sentence per group: which rows beat the baseline with intervals that exclude 0.5."""
+    base = next((r for r in grp if _is_base_row(r.key, baseline)), None)
+    what = "b = 0" if baseline is None else f"{baseline} (b = 0)"
     if base is None:
-        return "No b = 0 row in this group, so no shift is compared against the unshifted baseline."
-    better = [r.key.shift for r in grp if r.p_improve is not None and r.p_improve[1] > 0.5]
-    worse = [r.key.shift for r in grp if r.p_improve is not None and r.p_improve[2] < 0.5]
+        return f"No {what} row in this group, so nothing is compared against the baseline."
+    name = (lambda r: r.key.shift) if baseline is None else (lambda r: f"{r.key.algorithm} {r.key.shift}")
+    better = [name(r) for r in grp if r.p_improve is not None and r.p_improve[1] > 0.5]
+    worse = [name(r) for r in grp if r.p_improve is not None and r.p_improve[2] < 0.5]
+    p_head = "P(>0)" if baseline is None else "P(>base)"
     parts = []
-    parts.append(f"Better than b = 0 (P(>0) interval above 0.5): {', '.join(better) or 'none'}.")
+    parts.append(f"Better than {what} ({p_head} interval above 0.5): {', '.join(better) or 'none'}.")
     parts.append(f"Worse (interval below 0.5): {', '.join(worse) or 'none'}.")
-    parts.append("Others are not distinguishable from b = 0 with these seeds.")
+    parts.append(f"Others are not distinguishable from {what} with these seeds.")
     return " ".join(parts)
 
 
@@ -277,11 +320,12 @@ def write_leaderboard(
     summary: str | None = None,
     reps: int = BOOTSTRAP_REPS,
     plots: bool = True,
+    baseline: str | None = None,
 ) -> list[Row]:
     """Write ``leaderboard.md``, ``leaderboard.csv`` and PNG plots under ``out_dir``."""
     if not records:
         raise LeaderboardError("no run records found")
-    rows, skipped = build_rows(records, reps=reps)
+    rows, skipped = build_rows(records, reps=reps, baseline=baseline)
     if not rows:
         raise LeaderboardError(f"none of the {len(records)} run records is a completed run")
     out_dir = Path(out_dir)
@@ -302,7 +346,8 @@ def write_leaderboard(
         "records": f"{len(records)} read, {len(records) - len(skipped)} completed, {len(skipped)} left out (failed/interrupted/running)",
     }
     write_text_atomic(out_dir / "leaderboard.csv", rows_csv(rows))
-    write_text_atomic(out_dir / "leaderboard.md", rows_markdown(rows, title=title, header=header, summary=summary))
+    write_text_atomic(out_dir / "leaderboard.md", rows_markdown(rows, title=title, header=header, summary=summary,
+                                                                     baseline=baseline))
     if plots:
         plot_intervals(rows, out_dir / "intervals.png")
         plot_curves(records, out_dir / "curves.png")

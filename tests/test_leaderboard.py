@@ -141,3 +141,33 @@ def test_cli_check_malformed_reference_is_one_line(tmp_path, capsys):
     csv_path.write_text(head + "\n" + ",".join(cells) + "\n")
     code, _, err = run_cli(["check", str(folder), "--against", str(tmp_path / "ref")], capsys)
     assert_one_line_error(code, err, "check", "line 2: mean_lo must be a number")
+
+
+def test_baseline_algorithm_compares_across_algorithms(tmp_path):
+    """--baseline td3: every row of the same task is compared with td3's b = 0 row."""
+    recs = ([rec(0.0, s, v, algo="td3") for s, v in enumerate([1, 2, 3])]
+            + [rec(0.0, s, v, algo="ensemble-td3") for s, v in enumerate([0, 1, 2])]
+            + [rec(0.5, s, v, algo="rrs") for s, v in enumerate([10, 11, 12])]
+            + [rec(0.0, s, v, algo="td3", task="offshift/walker-v0") for s, v in enumerate([5, 6, 7])])
+    rows, _ = build_rows(recs, reps=300, baseline="td3")
+    by = {(r.key.task, r.key.algorithm): r for r in rows}
+    assert by[("offshift/hopper-medium-v0", "rrs")].p_improve[0] == 1.0  # every rrs run beats every td3 run
+    assert by[("offshift/hopper-medium-v0", "ensemble-td3")].p_improve[0] == pytest.approx(2 / 9)  # 1 win + 2 ties (half each) of 9 pairs
+    assert by[("offshift/hopper-medium-v0", "td3")].p_improve is None
+    assert by[("offshift/walker-v0", "td3")].p_improve is None  # another task: its own baseline
+    # without a baseline, rows only meet their own algorithm's b = 0 (rrs has none)
+    rows0, _ = build_rows(recs, reps=300)
+    assert {(r.key.algorithm, r.p_improve is None) for r in rows0 if r.key.task.endswith("hopper-medium-v0")} == {
+        ("td3", True), ("ensemble-td3", True), ("rrs", True)}
+    write_leaderboard(recs, tmp_path / "lb", title="t", command="c", reps=300, baseline="td3", plots=False)
+    md = (tmp_path / "lb" / "leaderboard.md").read_text()
+    assert "| algorithm | shift |" in md and "Better than td3 (b = 0) (P(>base) interval above 0.5): rrs +0.5." in md
+    table = list(csv.DictReader(open(tmp_path / "lb" / "leaderboard.csv")))
+    assert {r["compared_with"] for r in table} == {"td3 b=0"}
+
+
+def test_baseline_without_its_rows_is_one_line(tmp_path, capsys):
+    from offshift.leaderboard import LeaderboardError
+
+    with pytest.raises(LeaderboardError, match="--baseline sac: no completed b = 0 run of that algorithm"):
+        build_rows([rec(0.0, 0, 1.0, algo="td3")], baseline="sac")

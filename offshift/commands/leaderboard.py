@@ -17,6 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--title", default=None, help="heading of the Markdown table (default: the folder name)")
     p.add_argument("--summary", default=None, help="a paragraph placed under the header (e.g. the verdict)")
     p.add_argument("--reps", type=int, default=10_000, help="bootstrap replicates (default 10000)")
+    p.add_argument("--baseline", metavar="ALGO", default=None,
+                   help="compare algorithms: P(>base) of every row against ALGO at b = 0 on the same task "
+                        "(e.g. td3 for the online continuous comparison); default: each shift against b = 0")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=run)
 
@@ -37,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
         summary=args.summary,
         reps=args.reps,
         plots=not args.no_plots,
+        baseline=args.baseline,
     )
     print(f"wrote {out / 'leaderboard.md'} and {out / 'leaderboard.csv'}: {len(rows)} rows from {len(records)} records")
     return 0
