@@ -73,7 +73,7 @@ def suite(tmp_path_factory):
     logs: list[str] = []
     medium, expert, cards = write_suite(run, "pendulum", datasets=folder, run_as="runs/pendulum-td3-s0",
                                         medium_step=200, expert_step=400, full=1000, small=200, log=logs.append,
-                                        command=COMMAND)
+                                        command=COMMAND, notes="stopped early")
     return folder, run, medium, expert, cards, logs
 
 
@@ -86,7 +86,7 @@ def test_suite_writes_twelve_loadable_cards_and_two_policies(suite):
     e = get_card("pendulum-expert", folder)
     assert e.policy == "policies/pendulum-expert.npz" and e.action_noise == 0.1 and e.transitions == 1000
     assert e.policy_info.steps == 400 and e.policy_info.checkpoint == "runs/pendulum-td3-s0/checkpoints/step_000000400.pt"
-    assert e.policy_info.command == COMMAND
+    assert e.policy_info.command == COMMAND and e.policy_info.notes == "stopped early"
     assert e.checksum is None  # full size: no build unless --build-full
     imp = get_card("pendulum-imperfect-200", folder)
     assert (imp.action_noise, imp.random_action_prob) == (0.3, 0.3)

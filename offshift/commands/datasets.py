@@ -64,6 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="the run folder as the cards name it, relative to the project root (default runs/RUN_NAME)")
     ps.add_argument("--train-command", default=None,
                     help="the command that trained RUN, for the cards (default: read from RUN's run record)")
+    ps.add_argument("--notes", default="", help="a remark for every card's [policy_info] (e.g. why the run stopped)")
     ps.add_argument("--expert-step", type=int, default=None, help="use this checkpoint as the expert")
     ps.add_argument("--medium-step", type=int, default=None, help="use this checkpoint as the medium policy")
     ps.add_argument("--no-ship", action="store_true", help="write cards and policies only; generate nothing")
@@ -214,7 +215,8 @@ def run_suite(args: argparse.Namespace) -> int:
 
     medium, expert, cards = write_suite(args.run, args.name, run_as=args.run_as, expert_step=args.expert_step,
                                         medium_step=args.medium_step, ship=not args.no_ship,
-                                        build_full=args.build_full, force=args.force, command=args.train_command)
+                                        build_full=args.build_full, force=args.force, command=args.train_command,
+                                        notes=args.notes)
     print(f"wrote {len(cards)} cards: " + ", ".join(p.stem for p in cards))
     return 0
 

@@ -230,7 +230,7 @@ def size_suffix(small: int) -> str:
 
 def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert: Pick, *,
                 datasets: Path, run_as: str, ship: bool, full: int = FULL_SIZE,
-                small: int = SMALL_SIZE, command: str | None = None) -> list[CardText]:
+                small: int = SMALL_SIZE, command: str | None = None, notes: str = "") -> list[CardText]:
     """The twelve cards (text) of ``name``'s suite; ``run_as`` is the run folder relative to the project root."""
     from offshift.data.cards import find_card
 
@@ -244,8 +244,8 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
             "ref_source": random_card.ref_source}
     command = command or train_command(run_dir, run_as)
     ck = {p.step: f"{run_as}/checkpoints/{p.checkpoint.name}" for p in (medium, expert)}
-    info = {"medium": _policy_info(medium, command, 0, ck[medium.step]),
-            "expert": _policy_info(expert, command, 0, ck[expert.step])}
+    info = {"medium": _policy_info(medium, command, 0, ck[medium.step], notes),
+            "expert": _policy_info(expert, command, 0, ck[expert.step], notes)}
     pol = {k: f"policies/{name}-{k}.npz" for k in ("medium", "expert")}
     ret = {k: f"{p.mean_return:.0f}" for k, p in (("medium", medium), ("expert", expert))}
     cards: list[CardText] = []
@@ -303,7 +303,7 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
         lines += common(card)
         what = (f"a seeded subset of whole episodes, {size:,} transitions," if is_small else "every transition")
         lines.append(f"description = {_toml(f'{what} of the replay buffer of TD3 on {env_id} up to the medium policy (step {medium.step:,}; D4RL medium-replay)')}")
-        lines += ["", "[policy_info]", *_table({**info["medium"], "notes": "the run whose replay buffer this is, at the medium checkpoint"})]
+        lines += ["", "[policy_info]", *_table({**info["medium"], "notes": " ".join(filter(None, ["the run whose replay buffer this is, at the medium checkpoint.", notes]))})]
         cards.append(CardText(card + suffix, lines))
     return cards
 
@@ -311,7 +311,7 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
 def write_suite(run_dir: str | os.PathLike[str], name: str, *, datasets: str | os.PathLike[str] | None = None,
                 run_as: str | None = None, expert_step: int | None = None, medium_step: int | None = None,
                 ship: bool = True, build_full: bool = False, force: bool = False,
-                full: int = FULL_SIZE, small: int = SMALL_SIZE, command: str | None = None,
+                full: int = FULL_SIZE, small: int = SMALL_SIZE, command: str | None = None, notes: str = "",
                 log: Callable[[str], None] = print) -> tuple[Pick, Pick, list[Path]]:
     """Export the two actors, write the cards and (``ship``) the checksummed ``-10k`` files. Returns the cards."""
     from offshift.data.cards import datasets_dir, load_card
@@ -326,7 +326,7 @@ def write_suite(run_dir: str | os.PathLike[str], name: str, *, datasets: str | o
     log(f"{name}: medium = step {medium.step} (return {medium.mean_return:.1f}), "
         f"expert = step {expert.step} (return {expert.mean_return:.1f})")
     cards = suite_cards(name, run_dir, medium, expert, datasets=folder, run_as=run_as, ship=ship,
-                        full=full, small=small, command=command)
+                        full=full, small=small, command=command, notes=notes)
     targets = [folder / f"{c.name}.toml" for c in cards]
     if not force:
         for p in [*targets, *(folder / "policies" / f"{name}-{k}.npz" for k in ("medium", "expert"))]:
