@@ -21,7 +21,11 @@ def test_every_card_loads_and_validates():
     assert any(c.env_id == "Pendulum-v1" for c in cards)
     for c in cards:
         assert c.dataset_id.startswith("offshift/") and c.dataset_id.endswith("-v0")
-        assert c.checksum is not None, f"{c.name} has no checksum"
+        # shipped data and the random cards are verified; a full-size suite card may be an
+        # unbuilt recipe (1M MuJoCo steps to make): `datasets build` prints its checksum;
+        # replay cards are cheap to extract, so they always carry one
+        if c.shipped or c.source == "replay" or (c.policy == "random" and not c.segments):
+            assert c.checksum is not None, f"{c.name} has no checksum"
         assert c.ref_min_score is not None and c.ref_source
     mujoco = [c for c in cards if c.env_id in ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")]
     assert all(c.ref_max_score is not None and "D4RL" in c.ref_source for c in mujoco)

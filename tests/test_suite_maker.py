@@ -88,6 +88,7 @@ def test_suite_writes_twelve_loadable_cards_and_two_policies(suite):
     assert e.policy_info.steps == 400 and e.policy_info.checkpoint == "runs/pendulum-td3-s0/checkpoints/step_000000400.pt"
     assert e.policy_info.command == COMMAND and e.policy_info.notes == "stopped early"
     assert e.checksum is None  # full size: no build unless --build-full
+    assert get_card("pendulum-medium-replay", folder).checksum  # ... except the (cheap) replay card
     imp = get_card("pendulum-imperfect-200", folder)
     assert (imp.action_noise, imp.random_action_prob) == (0.3, 0.3)
     me = get_card("pendulum-medium-expert-200", folder)
@@ -95,7 +96,7 @@ def test_suite_writes_twelve_loadable_cards_and_two_policies(suite):
     assert [s.policy for s in me.segments] == ["policies/pendulum-medium.npz", "policies/pendulum-expert.npz"]
     rp = get_card("pendulum-medium-replay-200", folder)
     assert rp.source == "replay" and rp.replay_select == "episodes" and rp.run_checkpoint.endswith("step_000000200.pt")
-    assert len(logs) == 1 + 6
+    assert len(logs) == 1 + 6 + 1
 
 
 def test_shipped_small_files_match_their_checksums_and_rebuild(suite, monkeypatch, tmp_path):

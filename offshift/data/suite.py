@@ -35,6 +35,7 @@ With ``ship=True`` every ``-10k`` card is generated now, written as a gzip D4RL 
 ``datasets/data/`` and its checksum written into the card, so the cards load by name with no
 build and no checkpoint. Full-size cards get their checksum with ``build_full=True`` (1M
 MuJoCo steps each); without it ``datasets build`` builds them and prints the checksum to add.
+The full-size replay card is always checksummed (it is read from the checkpoint, not simulated).
 Reference scores are copied from the environment's ``NAME-random`` card.
 """
 
@@ -340,7 +341,8 @@ def write_suite(run_dir: str | os.PathLike[str], name: str, *, datasets: str | o
     for c, path in zip(cards, targets):
         lines = list(c.body)
         is_small = c.name.endswith(size_suffix(small))
-        if (is_small and ship) or (not is_small and build_full):
+        replay = c.name.startswith(f"{name}-medium-replay")  # extraction is cheap: always checksummed
+        if (is_small and ship) or (not is_small and (build_full or replay)):
             draft = path.with_name(f".{path.stem}.draft.toml")
             draft.write_text("\n".join(lines) + "\n")
             try:
