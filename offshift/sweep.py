@@ -280,12 +280,61 @@ def expand(spec: SweepSpec) -> list[dict[str, Any]]:
     return runs
 
 
-def plan(spec: SweepSpec, results: str | os.PathLike[str]) -> tuple[list[Job], int]:
-    """Jobs for the runs not yet completed, and how many runs were skipped as done."""
+# Fields a run can be selected by with ``--only FIELD=V1,V2`` (``env`` is an alias of ``env_id``).
+ONLY_FIELDS = ("dataset", "env_id", "algo", "label", "terminal_mode", "seed", "shift", "scale")
+
+
+def parse_only(items: Sequence[str] | None) -> dict[str, tuple[str, ...]]:
+    """``["env=Hopper-v5", "label=TD3,RRS K=3"]`` -> ``{"env_id": ("Hopper-v5",), "label": ("TD3", "RRS K=3")}``."""
+    out: dict[str, tuple[str, ...]] = {}
+    for item in items or ():
+        name, sep, values = item.partition("=")
+        name = {"env": "env_id"}.get(name.strip(), name.strip())
+        if not sep or not values.strip():
+            raise ConfigError(f"--only: expected FIELD=VALUE[,VALUE...], got '{item}'")
+        if name not in ONLY_FIELDS:
+            raise ConfigError(f"--only: unknown field '{name}' (choose from env, {', '.join(ONLY_FIELDS)})")
+        out[name] = out.get(name, ()) + tuple(v.strip() for v in values.split(",") if v.strip())
+    return out
+
+
+def _matches(single: Mapping[str, Any], only: Mapping[str, Sequence[str]]) -> bool:
+    for name, values in only.items():
+        have = single.get(name)
+        if isinstance(have, (int, float)) and not isinstance(have, bool):
+            try:
+                if not any(math.isclose(float(have), float(v)) for v in values):
+                    return False
+            except ValueError:
+                return False
+        elif str(have) not in values:
+            return False
+    return True
+
+
+def select(spec: SweepSpec, only: Mapping[str, Sequence[str]] | None = None) -> list[dict[str, Any]]:
+    """The spec's runs, restricted to those matching every ``only`` field (any of its values).
+
+    A selection is a slice of the same sweep: its runs have the same keys as in the full spec,
+    so running the rest later skips them. Each value must match some run (a typo is an error).
+    """
+    runs = expand(spec)
+    if not only:
+        return runs
+    for name, values in only.items():
+        for v in values:
+            if not any(_matches(r, {name: (v,)}) for r in runs):
+                raise ConfigError(f"--only {name}={v}: no run of spec '{spec.name}' has it")
+    return [r for r in runs if _matches(r, only)]
+
+
+def plan(spec: SweepSpec, results: str | os.PathLike[str],
+         only: Mapping[str, Sequence[str]] | None = None) -> tuple[list[Job], int]:
+    """Jobs for the (selected) runs not yet completed, and how many were skipped as done."""
     index = Path(results) / "index"
     todo, skipped = [], 0
     groups: dict[str, list[dict[str, Any]]] = {}
-    for single in expand(spec):
+    for single in select(spec, only):
         key = run_key(single)
         if _index_status(index / f"{key}.idx") == "completed":
             skipped += 1
@@ -542,11 +591,12 @@ def run_ray(jobs: Sequence[Job], results: str, *, address: str | None = None, th
 
 def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *, workers: int = 1,
           threads: int | None = None, executor: str = "local", address: str | None = None, command: str | None = None,
-          progress: bool | None = None, dry_run: bool = False) -> dict[str, Any]:
-    """Plan and run a sweep; return counts of runs done/skipped/failed and the jobs' results."""
+          progress: bool | None = None, dry_run: bool = False,
+          only: Mapping[str, Sequence[str]] | None = None) -> dict[str, Any]:
+    """Plan and run a sweep (or the slice ``only`` selects); return counts and the jobs' results."""
     spec = load_spec(spec_path)
     results = str(results)
-    jobs, skipped = plan(spec, results)
+    jobs, skipped = plan(spec, results, only)
     total_runs = sum(len(j.run_keys) for j in jobs) + skipped
     summary: dict[str, Any] = {"spec": spec.name, "runs": total_runs, "skipped": skipped, "jobs": len(jobs)}
     if dry_run:

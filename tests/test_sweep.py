@@ -191,3 +191,33 @@ def test_plan_is_seed_major(tmp_path):
     assert len(jobs) == 6
     assert [j.params["trainer"]["seed"] for j in jobs] == [0, 0, 1, 1, 2, 2]
     assert [j.params["terminal_mode"] for j in jobs] == ["plain", "absorbing"] * 3
+
+
+def test_only_selects_a_slice_with_the_full_sweeps_keys(tmp_path):
+    from offshift.sweep import parse_only
+
+    spec = load_spec(write_spec(tmp_path / "s.toml", seeds=(0, 1, 2), shifts=(0.0, 1.0, 8.0)))
+    full, _ = plan(spec, tmp_path / "res")
+    jobs, _ = plan(spec, tmp_path / "res", parse_only(["seed=1,2", "shift=8"]))
+    assert [j.params["trainer"]["seed"] for j in jobs] == [1, 2]
+    assert [j.params["shifts"] for j in jobs] == [[8.0], [8.0]]
+    full_keys = {k for j in full for k in j.run_keys}
+    assert {k for j in jobs for k in j.run_keys} <= full_keys  # a slice of the same sweep
+    online = tmp_path / "on.toml"
+    online.write_text(ONLINE_HEAD.replace('"dqn"}]', '"dqn"}, {label = "DQN -0.5", algo = "dqn", overrides = {shift = -0.5}}]')
+                      + 'seeds = [0, 1]\n[budget]\nsteps = 5\n')
+    picked, _ = plan(load_spec(online), tmp_path / "res", parse_only(["label=DQN -0.5", "env=MountainCar-v0"]))
+    assert len(picked) == 2 and all(j.labels == ("DQN -0.5",) for j in picked)
+
+
+@pytest.mark.parametrize("only, match", [(["colour=red"], "unknown field 'colour'"), (["seed"], "FIELD=VALUE"),
+                                         (["seed=7"], "seed=7: no run of spec 'tiny'")])
+def test_only_bad_values_are_usage_errors(tmp_path, capsys, only, match):
+    from cli_helpers import assert_one_line_error, run_cli
+
+    spec = write_spec(tmp_path / "s.toml")
+    args = ["sweep", str(spec), "--results", str(tmp_path / "res"), "--dry-run"]
+    for item in only:
+        args += ["--only", item]
+    code, _, err = run_cli(args, capsys)
+    assert_one_line_error(code, err, "sweep", match)

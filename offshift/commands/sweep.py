@@ -19,20 +19,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads per job (default 1: the nets are small)")
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="where jobs run (default local)")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
+    p.add_argument("--only", action="append", default=[], metavar="FIELD=V1,V2",
+                   help="run only the runs whose FIELD is one of the values (repeatable; fields: env, dataset, "
+                   "algo, label, terminal_mode, seed, shift, scale); the same keys as in the full sweep")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from offshift.errors import ConfigError
-    from offshift.sweep import sweep
+    from offshift.sweep import parse_only, sweep
 
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     if args.address is not None and args.executor != "ray":
         raise ConfigError(f"--address names a Ray cluster; it needs --executor ray (got --executor {args.executor})")
     summary = sweep(args.spec, args.results, workers=args.workers, threads=args.threads, executor=args.executor, address=args.address,
-                    command=args.command_line, dry_run=args.dry_run)
+                    command=args.command_line, dry_run=args.dry_run, only=parse_only(args.only))
     if args.dry_run:
         print(f"{summary['runs']} runs, {summary['skipped']} done, {summary['jobs']} jobs to run:")
         for line in summary["plan"]:
