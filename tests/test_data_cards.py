@@ -49,7 +49,9 @@ def test_every_card_policy_loads_and_says_how_it_was_trained():
 
 def test_shipped_files_match_their_cards():
     shipped = [c for c in list_cards() if c.shipped]
-    assert {c.name for c in shipped} >= {"hopper-random-10k", "walker2d-random-10k", "halfcheetah-random-10k"}
+    kinds = ("random", "medium", "expert", "medium-replay", "medium-expert", "imitate", "imperfect")
+    suite = {f"{env}-{kind}-10k" for env in ("hopper", "walker2d", "halfcheetah") for kind in kinds}
+    assert {c.name for c in shipped} >= suite  # the paper-size suite of issue 4, all shipped
     for c in shipped:
         path = c.shipped_path
         assert path.is_file() and path.stat().st_size <= SHIPPED_MAX_BYTES, path
