@@ -294,6 +294,10 @@ def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str],
     return "\n".join(out)
 
 
+MIN_SEEDS_TO_JUDGE = 2
+"""A row is called better or worse than its baseline only when both have at least this many seeds."""
+
+
 def verdict(grp: Sequence[Row], baseline: str | None = None) -> str:
     """One plain sentence per group: which rows beat the baseline with intervals that exclude 0.5."""
     base = next((r for r in grp if _is_base_row(r.key, baseline)), None)
@@ -301,10 +305,15 @@ def verdict(grp: Sequence[Row], baseline: str | None = None) -> str:
     if base is None:
         return f"No {what} row in this group, so nothing is compared against the baseline."
     name = (lambda r: r.key.shift) if baseline is None else (lambda r: f"{r.key.algorithm} {r.key.shift}")
-    better = [name(r) for r in grp if r.p_improve is not None and r.p_improve[1] > 0.5]
-    worse = [name(r) for r in grp if r.p_improve is not None and r.p_improve[2] < 0.5]
+    # One seed on either side gives a bootstrap interval of a single point: no evidence either way.
+    judged = [r for r in grp if r.p_improve is not None and min(len(r.seeds), len(base.seeds)) >= MIN_SEEDS_TO_JUDGE]
+    unjudged = [name(r) for r in grp if r.p_improve is not None and r not in judged]
+    better = [name(r) for r in judged if r.p_improve[1] > 0.5]
+    worse = [name(r) for r in judged if r.p_improve[2] < 0.5]
     p_head = "P(>0)" if baseline is None else "P(>base)"
     parts = []
+    if unjudged:
+        parts.append(f"Not judged (fewer than {MIN_SEEDS_TO_JUDGE} seeds here or in the baseline): {', '.join(unjudged)}.")
     parts.append(f"Better than {what} ({p_head} interval above 0.5): {', '.join(better) or 'none'}.")
     parts.append(f"Worse (interval below 0.5): {', '.join(worse) or 'none'}.")
     parts.append(f"Others are not distinguishable from {what} with these seeds.")

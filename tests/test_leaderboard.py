@@ -143,6 +143,18 @@ def test_cli_check_malformed_reference_is_one_line(tmp_path, capsys):
     assert_one_line_error(code, err, "check", "line 2: mean_lo must be a number")
 
 
+def test_one_seed_is_never_called_better_or_worse():
+    """A single seed's bootstrap interval is one point: the verdict must not read it as evidence."""
+    from offshift.leaderboard import verdict
+
+    one, _ = build_rows(sweep({0.0: [1], 8.0: [5], -8.0: [0]}), reps=200)
+    text = verdict(one)
+    assert "Not judged (fewer than 2 seeds here or in the baseline): -8, +8." in text
+    assert "Better than b = 0 (P(>0) interval above 0.5): none." in text and "Worse (interval below 0.5): none." in text
+    two, _ = build_rows(sweep({0.0: [1, 2], 8.0: [5, 6]}), reps=200)
+    assert "Not judged" not in verdict(two) and "interval above 0.5): +8." in verdict(two)
+
+
 def test_baseline_algorithm_compares_across_algorithms(tmp_path):
     """--baseline td3: every row of the same task is compared with td3's b = 0 row."""
     recs = ([rec(0.0, s, v, algo="td3") for s, v in enumerate([1, 2, 3])]
