@@ -272,12 +272,13 @@ def test_ctrl_c_leaves_a_checkpoint_and_an_interrupted_record(data, tmp_path):
         if step == 13:
             os.kill(os.getpid(), signal.SIGINT)
 
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN when the suite runs under nohup or `cmd &`
     with pytest.raises(KeyboardInterrupt):
         train(data, tmp_path / "int", run_config(), on_step=ctrl_c)
     rec = RunRecord.load(tmp_path / "int" / "records" / "00_b+0.json")
     assert rec.status == "interrupted" and rec.steps_done == 13 and rec.final is None
     assert [s for s, _ in list_checkpoints(tmp_path / "int")][-1] == 13
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) is before  # the caller's handler restored
     resumed = train(data, tmp_path / "int", run_config(), resume=True)
     assert [r.numbers() for r in resumed] == [r.numbers() for r in full]
     assert_same_tensors(agent_state(tmp_path / "int", 40), agent_state(tmp_path / "full", 40))
