@@ -306,8 +306,10 @@ def verdict(grp: Sequence[Row], baseline: str | None = None) -> str:
         return f"No {what} row in this group, so nothing is compared against the baseline."
     name = (lambda r: r.key.shift) if baseline is None else (lambda r: f"{r.key.algorithm} {r.key.shift}")
     # One seed on either side gives a bootstrap interval of a single point: no evidence either way.
-    judged = [r for r in grp if r.p_improve is not None and min(len(r.seeds), len(base.seeds)) >= MIN_SEEDS_TO_JUDGE]
-    unjudged = [name(r) for r in grp if r.p_improve is not None and r not in judged]
+    compared = [r for r in grp if r.p_improve is not None]
+    enough = {id(r): min(len(r.seeds), len(base.seeds)) >= MIN_SEEDS_TO_JUDGE for r in compared}
+    judged = [r for r in compared if enough[id(r)]]
+    unjudged = [name(r) for r in compared if not enough[id(r)]]
     better = [name(r) for r in judged if r.p_improve[1] > 0.5]
     worse = [name(r) for r in judged if r.p_improve[2] < 0.5]
     p_head = "P(>0)" if baseline is None else "P(>base)"

@@ -153,6 +153,9 @@ def test_one_seed_is_never_called_better_or_worse():
     assert "Better than b = 0 (P(>0) interval above 0.5): none." in text and "Worse (interval below 0.5): none." in text
     two, _ = build_rows(sweep({0.0: [1, 2], 8.0: [5, 6]}), reps=200)
     assert "Not judged" not in verdict(two) and "interval above 0.5): +8." in verdict(two)
+    mixed, _ = build_rows(sweep({0.0: [1, 2], 8.0: [5, 6], -8.0: [0]}), reps=200)
+    assert verdict(mixed).startswith("Not judged (fewer than 2 seeds here or in the baseline): -8. "
+                                     "Better than b = 0 (P(>0) interval above 0.5): +8.")
 
 
 def test_baseline_algorithm_compares_across_algorithms(tmp_path):
