@@ -589,6 +589,23 @@ def run_ray(jobs: Sequence[Job], results: str, *, address: str | None = None, th
             ray.shutdown()
 
 
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    h, rem = divmod(s, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def progress_line(name: str, result: Mapping[str, Any], counts: Mapping[str, int], total: int, elapsed: float) -> str:
+    """One log line for a finished job: what it was, how it ended, the sweep's counts and a rough ETA."""
+    finished = sum(counts.values())
+    eta = f", ETA {_duration(elapsed / finished * (total - finished))}" if 0 < finished < total else ""
+    status = result.get("status", "failed")
+    return (f"sweep {name}: job {result.get('job')} {status} [{finished}/{total} jobs: {counts.get('completed', 0)} done, "
+            f"{counts.get('failed', 0)} failed, {counts.get('busy', 0) + counts.get('elsewhere', 0)} held elsewhere; "
+            f"elapsed {_duration(elapsed)}{eta}]")
+
+
 def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *, workers: int = 1,
           threads: int | None = None, executor: str = "local", address: str | None = None, command: str | None = None,
           progress: bool | None = None, dry_run: bool = False,
@@ -607,13 +624,20 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
     counts = {"completed": 0, "failed": 0, "busy": 0, "elsewhere": 0}
     bar = tqdm(total=len(jobs), unit="job", desc=f"sweep {spec.name}", disable=(not progress) if progress is not None else None)
 
+    # Without a terminal (nohup, a CI log) the bar is off; print one plain line per finished job instead.
+    log_lines = progress is None and bar.disable
+    started = time.monotonic()
+
     def on_result(r: Mapping[str, Any]) -> None:
         counts[r["status"] if r["status"] in counts else "failed"] += 1
         bar.update(1)
+        left = len(jobs) - sum(counts.values())
         bar.set_postfix(done=counts["completed"], failed=counts["failed"], busy=counts["busy"] + counts["elsewhere"],
-                        left=len(jobs) - sum(counts.values()))
+                        left=left)
         if r["status"] == "failed":
             tqdm.write(f"job {r['job']} failed: {r.get('error', 'see its run record')}", file=sys.stderr)
+        if log_lines:
+            print(progress_line(spec.name, r, counts, len(jobs), time.monotonic() - started), file=sys.stderr, flush=True)
 
     try:
         if executor == "local":

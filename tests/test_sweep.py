@@ -221,3 +221,18 @@ def test_only_bad_values_are_usage_errors(tmp_path, capsys, only, match):
         args += ["--only", item]
     code, _, err = run_cli(args, capsys)
     assert_one_line_error(code, err, "sweep", match)
+
+
+def test_without_a_terminal_each_finished_job_prints_a_progress_line(tmp_path, capsys):
+    from offshift.sweep import progress_line
+
+    spec = write_spec(tmp_path / "s.toml", seeds=(0, 1))
+    out = sweep(spec, tmp_path / "res")  # progress left to auto: stderr is not a terminal under capsys
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("sweep tiny: job")]
+    assert out["completed"] == 2 and len(lines) == 2
+    assert "completed [1/2 jobs: 1 done, 0 failed" in lines[0] and "ETA" in lines[0]
+    assert "[2/2 jobs: 2 done, 0 failed" in lines[1] and "ETA" not in lines[1]
+    line = progress_line("x", {"job": "k", "status": "failed"}, {"completed": 1, "failed": 1}, 6, 120.0)
+    assert line == "sweep x: job k failed [2/6 jobs: 1 done, 1 failed, 0 held elsewhere; elapsed 2m00s, ETA 4m00s]"
+    sweep(spec, tmp_path / "res2", progress=False)  # asked to be quiet: no lines
+    assert "sweep tiny: job" not in capsys.readouterr().err
