@@ -37,17 +37,6 @@ def write_d4rl_hdf5(path, *, episodes=3, length=20, discrete=False, act_scale=1.
     return path  # like a real D4RL file, it names no env: pass --env
 
 
-def loader_available() -> bool:
-    try:
-        from offshift.data.io import load  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-needs_loader = pytest.mark.skipif(not loader_available(), reason="offshift.data.io.load not built yet")
-
-
 def base_args(tmp_path, *extra):
     return ["train", "--algo", "bcq", "--dataset", str(tmp_path / "none.hdf5"), "--steps", "10",
             "--out", str(tmp_path / "out"), "--no-progress", *extra]
@@ -95,7 +84,6 @@ def test_real_entry_point_prints_one_line(tmp_path):
                                                 "(expected a comma-separated list like 0,1,8,-8)"]
 
 
-@needs_loader
 def test_round_trip_writes_records_and_resumes(tmp_path, capsys):
     data = write_d4rl_hdf5(tmp_path / "tiny.hdf5")
     out = tmp_path / "out"
@@ -125,7 +113,6 @@ def test_round_trip_writes_records_and_resumes(tmp_path, capsys):
     assert code == 2 and "another configuration" in err and len(err.strip().splitlines()) == 1
 
 
-@needs_loader
 @pytest.mark.parametrize(
     "kind, extra, message",
     [
@@ -145,7 +132,6 @@ def test_dataset_env_mismatch_is_one_line(tmp_path, capsys, kind, extra, message
     assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, err
 
 
-@needs_loader
 def test_dataset_saved_by_offshift_names_its_env(tmp_path, capsys):
     from test_train import pendulum_data
 
@@ -162,7 +148,6 @@ def test_dataset_saved_by_offshift_names_its_env(tmp_path, capsys):
     assert rec.final is not None and rec.references is None and "n/a" in out
 
 
-@needs_loader
 def test_missing_dataset_is_one_line(tmp_path, capsys):
     code, _, err = run_cli(base_args(tmp_path), capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "none.hdf5" in err, err
@@ -200,7 +185,6 @@ def test_real_algorithms_resume_exactly(tmp_path, algo):
     assert isinstance(RunRecord.load(tmp_path / "full" / "records" / "01_b+8.json").final.mean_return, float)
 
 
-@needs_loader
 def test_quickstart_smoke_prints_a_table_from_records(tmp_path, capsys):
     argv = ["quickstart", "--steps", "4", "--eval-episodes", "1", "--out", str(tmp_path / "qs"), "--no-progress"]
     code, out, err = run_cli(argv, capsys)
