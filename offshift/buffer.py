@@ -169,13 +169,18 @@ class Buffer:
         """Generator state and position; the contents too unless the buffer is rebuilt from data."""
         state: dict[str, object] = {"generator": self.generator.get_state(), "size": self.size, "pos": self.pos}
         if include_data:
+            # A copy, not a view: torch.save writes a view's whole storage, so a slice of a
+            # 1M-row buffer would cost the full capacity on disk however few rows are filled.
+            def filled(t: torch.Tensor) -> torch.Tensor:
+                return t[: self.size].to("cpu", copy=True)
+
             state["data"] = {
-                "observations": self.observations[: self.size].cpu(),
-                "actions": self.actions[: self.size].cpu(),
-                "rewards": self.rewards[: self.size].cpu(),
-                "next_observations": self.next_observations[: self.size].cpu(),
-                "terminations": self.terminations[: self.size].cpu(),
-                **({"masks": self.masks[: self.size].cpu()} if self.masks is not None else {}),
+                "observations": filled(self.observations),
+                "actions": filled(self.actions),
+                "rewards": filled(self.rewards),
+                "next_observations": filled(self.next_observations),
+                "terminations": filled(self.terminations),
+                **({"masks": filled(self.masks)} if self.masks is not None else {}),
             }
         return state
 

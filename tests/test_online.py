@@ -328,3 +328,25 @@ def test_trainer_schedule_follows_the_algorithm():
     assert (t.steps, t.env_steps_per_step, t.update_after, t.batch_size, t.eval_every) == (5000, 10, 1000, 128, 500)
     with pytest.raises(ConfigError, match="multiple of"):
         trainer_config(OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=1005), cl)
+
+
+def test_buffer_checkpoint_holds_only_the_filled_rows():
+    """A checkpoint's size follows the rows filled, not the capacity (a 1M buffer after 10 steps)."""
+    import io
+
+    from offshift.buffer import Buffer
+
+    buf = Buffer(200_000, (50,), (2,), num_rewards=3, num_masks=3, seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        buf.add(rng.normal(size=50), rng.normal(size=2), rng.normal(size=3), rng.normal(size=50), False, np.ones(3))
+    blob = io.BytesIO()
+    torch.save(buf.state_dict(), blob)
+    assert blob.tell() < 100_000  # the full storage would be about 80 MB
+    blob.seek(0)
+    other = Buffer(200_000, (50,), (2,), num_rewards=3, num_masks=3, seed=2)
+    other.load_state_dict(torch.load(blob, weights_only=True))
+    assert other.size == 10 and other.pos == 10
+    for name in ("observations", "actions", "rewards", "next_observations", "terminations", "masks"):
+        assert torch.equal(getattr(other, name)[:10], getattr(buf, name)[:10])
+    assert torch.equal(other.sample(4).observations, buf.sample(4).observations)  # generator state restored
