@@ -39,6 +39,7 @@ gone (same host) is stale and taken over. An interrupted job resumes from its ch
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import math
 import os
@@ -51,7 +52,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from offshift.atomic import write_json_atomic, write_text_atomic
-from offshift.errors import ConfigError
+from offshift.errors import ConfigError, OffshiftError
 from offshift.records import config_hash
 
 try:  # Python 3.11+
@@ -451,8 +452,28 @@ class _Lock:
             self.held = False
 
 
+class SweepStopped(OffshiftError):
+    """A failure no later run can avoid (a full disk): the sweep stops rather than fail every job."""
+
+
+def _disk_full(exc: BaseException) -> OSError | None:
+    """The out-of-space (or over-quota) OSError in ``exc``'s chain of causes, if any."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return e
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, command: str | None = None) -> dict[str, Any]:
-    """Train one job under ``results/runs/<job key>/``; write its index entries. Never raises."""
+    """Train one job under ``results/runs/<job key>/``; write its index entries.
+
+    A failed run is recorded as failed and returned; only Ctrl-C and a full disk
+    (:class:`SweepStopped`) raise.
+    """
     if not isinstance(job, Job):
         job = Job(**job)
     import torch
@@ -479,7 +500,11 @@ def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, comman
             return {"job": job.key, "status": status}
         except KeyboardInterrupt:
             raise
-        except BaseException as exc:  # a failed run must not stop the sweep
+        except BaseException as exc:  # a failed run must not stop the sweep ...
+            full = _disk_full(exc)
+            if full is not None:  # ... but a full disk fails every run after it: stop instead
+                raise SweepStopped(f"sweep stopped: no space left on the device holding {results} ({full}); "
+                                   "completed runs are kept, free some space and run the sweep again") from None
             msg = f"{type(exc).__name__}: {exc}"
             for key in job.run_keys:
                 write_json_atomic(index / f"{key}.idx", {"status": "failed", "record": str(Path("runs") / job.key),
@@ -544,11 +569,16 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
 
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
         futures = [pool.submit(run_job, dataclasses.asdict(j), results, threads, command) for j in jobs]
-        for fut in as_completed(futures):
-            r = fut.result()
-            out.append(r)
-            if on_result:
-                on_result(r)
+        try:
+            for fut in as_completed(futures):
+                r = fut.result()
+                out.append(r)
+                if on_result:
+                    on_result(r)
+        except BaseException:  # a stopped sweep starts no queued job (the running ones finish)
+            for fut in futures:
+                fut.cancel()
+            raise
     return out
 
 

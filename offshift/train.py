@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import math
 import os
 import re
@@ -613,8 +614,14 @@ class Trainer:
             "trainer": self._trainer_state(),
         }
         path = checkpoint_dir(self.out_dir) / f"step_{self.step:09d}.pt"
-        with atomic_path(path, overwrite=True) as tmp:
-            torch.save(state, tmp)
+        # Serialized in memory, then written with plain file I/O: torch's own file writer turns
+        # a full disk into an opaque RuntimeError, this way it stays an OSError (ENOSPC) that a
+        # sweep recognises and stops on.
+        blob = io.BytesIO()
+        torch.save(state, blob)
+        with atomic_path(path, overwrite=True) as tmp, open(tmp, "wb") as f:
+            f.write(blob.getbuffer())
+        del blob
         self.last_checkpoint_step = self.step
         for _, old in list_checkpoints(self.out_dir)[: -self.config.keep_checkpoints]:
             old.unlink(missing_ok=True)

@@ -236,3 +236,32 @@ def test_without_a_terminal_each_finished_job_prints_a_progress_line(tmp_path, c
     assert line == "sweep x: job k failed [2/6 jobs: 1 done, 1 failed, 0 held elsewhere; elapsed 2m00s, ETA 4m00s]"
     sweep(spec, tmp_path / "res2", progress=False)  # asked to be quiet: no lines
     assert "sweep tiny: job" not in capsys.readouterr().err
+
+
+def test_a_full_disk_stops_the_sweep_with_one_line(tmp_path, capsys, monkeypatch):
+    """ENOSPC while writing a checkpoint stops the sweep (exit 2, one line) instead of failing job after job."""
+    import builtins
+    import errno
+
+    from cli_helpers import assert_one_line_error, run_cli
+
+    import offshift.train
+
+    calls = []
+
+    def full_disk_open(file, mode="r", *args, **kwargs):
+        if str(file).endswith(".pt") and "w" in mode:
+            calls.append(file)
+            raise OSError(errno.ENOSPC, "No space left on device", str(file))
+        return builtins.open(file, mode, *args, **kwargs)
+
+    monkeypatch.setattr(offshift.train, "open", full_disk_open, raising=False)
+    spec = write_spec(tmp_path / "s.toml", seeds=(0, 1, 2))
+    res = tmp_path / "res"
+    code, _, err = run_cli(["sweep", str(spec), "--results", str(res)], capsys)
+    assert_one_line_error(code, err, "sweep", match="no space left on the device holding")
+    assert len(calls) == 1  # the first checkpoint of the first job; the other two jobs never started
+    assert not list((res / "index").glob("*.idx"))  # nothing recorded as a failed run
+    monkeypatch.undo()
+    out = sweep(spec, res, progress=False)  # space freed: the same sweep runs everything
+    assert out["completed"] == 3 and out["skipped"] == 0
