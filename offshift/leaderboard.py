@@ -242,8 +242,20 @@ def rows_csv(rows: Iterable[Row]) -> str:
     return buf.getvalue()
 
 
-def _fmt_ci(t: tuple[float, float, float]) -> str:
-    return f"{t[0]:.1f} [{t[1]:.1f}, {t[2]:.1f}]"
+def _decimals(values: Iterable[float]) -> int:
+    """Decimals that keep about three significant digits of a table's largest value (1 to 3).
+
+    Normalized scores (tens) get one decimal; MiniGrid's returns in [0, 1] get two or three,
+    where one would print 0.96 and 0.99 both as 1.0.
+    """
+    finite = [abs(v) for v in values if math.isfinite(v) and v != 0]
+    if not finite:
+        return 1
+    return min(3, max(1, 2 - math.floor(math.log10(max(finite)))))
+
+
+def _fmt_ci(t: tuple[float, float, float], decimals: int = 1) -> str:
+    return f"{t[0]:.{decimals}f} [{t[1]:.{decimals}f}, {t[2]:.{decimals}f}]"
 
 
 def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str], summary: str | None = None,
@@ -279,14 +291,16 @@ def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str],
                     f"| algorithm | shift | seeds | mean | IQM | {p_head} | raw return | metric |",
                     "|---|---|---|---|---|---|---|---|"]
         best = max(grp, key=lambda r: r.iqm[0])
+        d = _decimals([v for r in grp for v in (*r.mean, *r.iqm)])
+        dr = _decimals([float(r.raw_returns.mean()) for r in grp])
         for row in grp:
             p = "—" if row.p_improve is None else f"{row.p_improve[0]:.2f} [{row.p_improve[1]:.2f}, {row.p_improve[2]:.2f}]"
             cells = [row.key.shift] if baseline is None else [row.key.algorithm, row.key.shift]
             if row is best and len(grp) > 1:
                 cells = [f"**{c}**" for c in cells]
             out.append(
-                f"| {' | '.join(cells)} | {len(row.seeds)} | {_fmt_ci(row.mean)} | {_fmt_ci(row.iqm)} | {p} | "
-                f"{row.raw_returns.mean():.1f} | {row.metric} |"
+                f"| {' | '.join(cells)} | {len(row.seeds)} | {_fmt_ci(row.mean, d)} | {_fmt_ci(row.iqm, d)} | {p} | "
+                f"{row.raw_returns.mean():.{dr}f} | {row.metric} |"
             )
         out.append("")
         out.append(verdict(grp, baseline))

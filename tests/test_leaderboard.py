@@ -186,3 +186,14 @@ def test_baseline_without_its_rows_is_one_line(tmp_path, capsys):
 
     with pytest.raises(LeaderboardError, match="--baseline sac: no completed b = 0 run of that algorithm"):
         build_rows([rec(0.0, 0, 1.0, algo="td3")], baseline="sac")
+
+
+def test_decimals_follow_the_scale_of_the_table():
+    from offshift.leaderboard import _decimals, _fmt_ci
+
+    assert _decimals([35.6, 19.1, 2.0]) == 1  # normalized scores
+    assert _decimals([-200.0, -176.3]) == 1  # MountainCar returns
+    assert _decimals([8.5, 6.4]) == 2
+    assert _decimals([0.96, 0.99, 0.1]) == 3  # MiniGrid returns: one decimal would print both as 1.0
+    assert _decimals([0.006, 0.0]) == 3 and _decimals([0.0, float("nan")]) == 1
+    assert _fmt_ci((0.964, 0.951, 0.975), 2) == "0.96 [0.95, 0.97]"
