@@ -428,7 +428,8 @@ def plot_curves(records: Sequence[RunRecord], path: Path) -> None:
             ax.plot(steps, m, marker="o", markersize=3, label=f"b={label}")
             ax.fill_between(steps, m - se, m + se, alpha=0.2)
         ax.set_title(" · ".join(group[:2]) + f"\n{group[3]}", fontsize=8)
-        ax.set_xlabel("update step", fontsize=8)
+        online = all(r.kind == "online" for recs in shifts.values() for r in recs)
+        ax.set_xlabel("environment step" if online else "update step", fontsize=8)
         ax.set_ylabel("score (mean ± s.e. over seeds)", fontsize=8)
         ax.legend(fontsize=6)
     for ax in list(axes.flat)[n:]:
