@@ -375,7 +375,7 @@ def write_leaderboard(
                                                                      baseline=baseline))
     if plots:
         plot_intervals(rows, out_dir / "intervals.png")
-        plot_curves(records, out_dir / "curves.png")
+        plot_curves(records, out_dir / "curves.png", baseline=baseline)
     return rows
 
 
@@ -399,7 +399,9 @@ def plot_intervals(rows: Sequence[Row], path: Path) -> None:
     _save_fig(fig, path)
 
 
-def plot_curves(records: Sequence[RunRecord], path: Path) -> None:
+def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None = None) -> None:
+    """One panel per comparison group (as in the tables), one line per shift, or per
+    algorithm and shift when algorithms are compared against ``baseline``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -409,7 +411,8 @@ def plot_curves(records: Sequence[RunRecord], path: Path) -> None:
     for rec in records:
         if rec.curve:
             k = row_key(rec)
-            by_group[k.group][k.shift].append(rec)
+            line = f"b={k.shift}" if baseline is None else f"{k.algorithm} b={k.shift}"
+            by_group[compare_group(k, baseline)][line].append(rec)
     if not by_group:
         return
     n = len(by_group)
@@ -425,9 +428,9 @@ def plot_curves(records: Sequence[RunRecord], path: Path) -> None:
                 vals.append((np.mean(pts), np.std(pts) / max(1, math.sqrt(len(pts)))))
             m = np.array([v[0] for v in vals])
             se = np.array([v[1] for v in vals])
-            ax.plot(steps, m, marker="o", markersize=3, label=f"b={label}")
+            ax.plot(steps, m, marker="o", markersize=3, label=label)
             ax.fill_between(steps, m - se, m + se, alpha=0.2)
-        ax.set_title(" · ".join(group[:2]) + f"\n{group[3]}", fontsize=8)
+        ax.set_title(" · ".join(group[:-2]) + f"\npreset {group[-2]} · {group[-1]}", fontsize=8)
         online = all(r.kind == "online" for recs in shifts.values() for r in recs)
         ax.set_xlabel("environment step" if online else "update step", fontsize=8)
         ax.set_ylabel("score (mean ± s.e. over seeds)", fontsize=8)
