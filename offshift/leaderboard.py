@@ -294,7 +294,7 @@ def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str],
         d = _decimals([v for r in grp for v in (*r.mean, *r.iqm)])
         dr = _decimals([float(r.raw_returns.mean()) for r in grp])
         for row in grp:
-            p = "—" if row.p_improve is None else f"{row.p_improve[0]:.2f} [{row.p_improve[1]:.2f}, {row.p_improve[2]:.2f}]"
+            p = "—" if row.p_improve is None else _fmt_ci(row.p_improve, 2)
             cells = [row.key.shift] if baseline is None else [row.key.algorithm, row.key.shift]
             if row is best and len(grp) > 1:
                 cells = [f"**{c}**" for c in cells]
@@ -407,7 +407,7 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    by_group: dict[tuple[str, ...], dict[str, list[RunRecord]]] = defaultdict(lambda: defaultdict(list))
+    by_group: dict[tuple[str, ...], dict[str, list[RunRecord]]] = defaultdict(lambda: defaultdict(list))  # group -> line -> runs
     for rec in records:
         if rec.curve:
             k = row_key(rec)
@@ -419,8 +419,8 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
     cols = min(3, n)
     rows_n = math.ceil(n / cols)
     fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
-    for ax, (group, shifts) in zip(axes.flat, sorted(by_group.items())):
-        for label, recs in sorted(shifts.items()):
+    for ax, (group, lines) in zip(axes.flat, sorted(by_group.items())):
+        for label, recs in sorted(lines.items()):
             steps = sorted({p.step for r in recs for p in r.curve})
             vals = []
             for s in steps:
@@ -431,7 +431,7 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
             ax.plot(steps, m, marker="o", markersize=3, label=label)
             ax.fill_between(steps, m - se, m + se, alpha=0.2)
         ax.set_title(" · ".join(group[:-2]) + f"\npreset {group[-2]} · {group[-1]}", fontsize=8)
-        online = all(r.kind == "online" for recs in shifts.values() for r in recs)
+        online = all(r.kind == "online" for recs in lines.values() for r in recs)
         ax.set_xlabel("environment step" if online else "update step", fontsize=8)
         ax.set_ylabel("score (mean ± s.e. over seeds)", fontsize=8)
         ax.legend(fontsize=6)
