@@ -120,6 +120,10 @@ class RunRecord:
     shifts: tuple[float, ...] = (0.0,)
     """Every member's shift in the process, in member order."""
     scale: float = 1.0
+    reward_transform: Mapping[str, Any] | None = None
+    """``{"scale": K, "shift": B, "relabels": n}``: the agent trained on ``K·r + B`` of the data before any
+    relabel -- the provenance chain's relabels composed with this policy's own ``scale``/``shift``
+    (``shift`` alone is this run's b). None in records written before offshift recorded it."""
     terminal_mode: str = "plain"
     gamma: float | None = None
     shift_via: str = "relabel"
@@ -163,7 +167,7 @@ class RunRecord:
             raise ValueError(f"status must be one of {STATUSES}, got '{self.status}'")
         # Free-form mappings are stored as their JSON form (tuples -> lists, ...), so that a
         # record read back compares equal to the one written.
-        for name in ("algo_config", "trainer_config", "references", "packages", "machine", "extra"):
+        for name in ("algo_config", "trainer_config", "references", "reward_transform", "packages", "machine", "extra"):
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, json.loads(json.dumps(_jsonable(value))))

@@ -21,7 +21,7 @@ in both modes.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal, Mapping
 
 import numpy as np
 
@@ -96,6 +96,46 @@ def relabel(
     }
     meta = data.meta.replace(provenance=tuple(data.meta.provenance) + (step,))
     return data.replace(rewards=new_rewards, meta=meta)
+
+
+def prior_relabels(meta: Any) -> list[Mapping[str, Any]]:
+    """The relabel steps a dataset's provenance records, oldest first."""
+    return [step for step in getattr(meta, "provenance", ()) if isinstance(step, Mapping) and step.get("op") == "relabel"]
+
+
+def describe_relabel(step: Mapping[str, Any]) -> str:
+    """``k=1, b=+8, plain`` (``absorbing, gamma=0.99``): one provenance step as users read it."""
+    mode = str(step.get("terminal_mode", "plain"))
+    if step.get("gamma") is not None and mode == "absorbing":
+        mode += f", gamma={float(step['gamma']):g}"
+    return f"k={float(step.get('scale', 1.0)):g}, b={float(step.get('shift', 0.0)):+g}, {mode}"
+
+
+def check_reshift(meta: Any, *, shifting: bool, allow: bool, where: str, how: str = "pass --allow-reshift") -> None:
+    """Refuse to shift data that ``offshift relabel`` already shifted (a double shift), unless ``allow``.
+
+    ``shifting`` is whether this operation changes rewards (a b != 0 or a k != 1); training
+    on relabeled data as it is (b = 0, k = 1) is fine. Raises :class:`ConfigError` naming the
+    data and its latest relabel.
+    """
+    steps = prior_relabels(meta)
+    if not shifting or allow or not steps:
+        return
+    more = f" and {len(steps) - 1} earlier" if len(steps) > 1 else ""
+    raise ConfigError(
+        f"{where}: provenance already records a relabel ({describe_relabel(steps[-1])}){more}; {how} to shift again"
+    )
+
+
+def total_transform(meta: Any, *, shift: float, scale: float = 1.0) -> dict[str, Any]:
+    """The composed ``r' = K·r + B`` of the provenance chain's relabels and this run's own ``k·r + b``.
+
+    ``r_data = k0·r + b0`` and ``r' = k·r_data + b`` give ``K = k·k0``, ``B = k·b0 + b``;
+    ``relabels`` counts the steps (the run's own counts when it changes rewards).
+    """
+    k0, b0 = meta.reward_transform
+    own = shift != 0.0 or scale != 1.0
+    return {"scale": float(scale * k0), "shift": float(scale * b0 + shift), "relabels": len(prior_relabels(meta)) + own}
 
 
 def format_shift(shift: float, scale: float = 1.0) -> str:

@@ -101,6 +101,8 @@ class SweepSpec:
     envs: tuple[str, ...] = ()
     arms: tuple[Arm, ...] = ()
     device: str = "cpu"
+    allow_reshift: bool = False
+    """Shift datasets whose provenance already records a relabel (a permission: not part of run keys)."""
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -145,6 +147,12 @@ class SweepSpec:
         for name in ("name", "preset", "device"):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"{name} must be a string, got {getattr(self, name)!r}")
+        if not isinstance(self.allow_reshift, bool):
+            raise ConfigError(f"allow_reshift must be true or false, got {self.allow_reshift!r}")
+        for name in ("seeds", "datasets", "envs", "algorithms", "shifts", "scales", "terminal_modes"):
+            _check_unique(name, getattr(self, name))
+        labels = [a.label for a in self.arms]
+        _check_unique("arms: label", labels)
         if self.gamma is not None and not (number(self.gamma) and 0.0 < self.gamma < 1.0):
             raise ConfigError(f"gamma must be a number in (0, 1), got {self.gamma!r}")
         for name, value in self.budget.items():
@@ -153,6 +161,17 @@ class SweepSpec:
                                   f"got {value!r}")
         if not all(isinstance(v, Mapping) for v in self.overrides.values()):
             raise ConfigError("overrides must hold one table per algorithm, e.g. [overrides.bcq] batch_size = 100")
+
+
+def _check_unique(name: str, values: Sequence[Any]) -> None:
+    """Two equal values would train the same run twice under one run key (``-0`` equals ``0``)."""
+    seen: dict[Any, Any] = {}
+    for v in values:
+        key = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+        if key in seen:
+            same = f"{v!r} twice" if repr(seen[key]) == repr(v) else f"{seen[key]!r} and {v!r}, the same value"
+            raise ConfigError(f"{name} lists {same}; each run would train twice under one run key")
+        seen[key] = v
 
 
 def _shown(values: Any) -> str:
@@ -166,14 +185,23 @@ _KIND_ONLY = {
 }
 
 
-def load_spec(path: str | os.PathLike[str]) -> SweepSpec:
+def load_spec(path: str | os.PathLike[str], *, max_runs: int | None = None) -> SweepSpec:
+    """Read and check a spec; one that expands to more than ``max_runs`` runs is refused before expansion."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such sweep spec") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, not a sweep spec (a TOML file)") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason}); a sweep spec is a TOML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the sweep spec ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not a usable sweep spec (nested too deeply)") from None
     fields = {f.name for f in dataclasses.fields(SweepSpec)}
     unknown = sorted(set(raw) - fields)
     if unknown:
@@ -199,7 +227,10 @@ def load_spec(path: str | os.PathLike[str]) -> SweepSpec:
                     raise ConfigError(f"{name} must be a list, e.g. {name} = [...], got {raw[name]!r}")
                 raw[name] = tuple(raw[name])
         raw.setdefault("name", path.stem)
-        return SweepSpec(arms=arms, **raw)
+        spec = SweepSpec(arms=arms, **raw)
+        if max_runs is not None:
+            check_size(spec, max_runs)
+        return spec
     except TypeError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     except ConfigError as exc:
@@ -207,6 +238,24 @@ def load_spec(path: str | os.PathLike[str]) -> SweepSpec:
 
 
 # -- expansion --------------------------------------------------------------------------
+MAX_RUNS = 5000
+"""Default cap on the runs one spec may expand to (``--max-runs``): a typo such as ``seeds = [0, ..., 9999]``
+would otherwise plan for minutes and gigabytes before the first job."""
+
+
+def spec_size(spec: SweepSpec) -> int:
+    """How many single runs ``expand(spec)`` gives, computed without expanding."""
+    if spec.kind == "offline":
+        return math.prod(len(x) for x in (spec.datasets, spec.algorithms, spec.terminal_modes, spec.scales,
+                                          spec.seeds, spec.shifts))
+    return len(spec.envs) * len(spec.arms) * len(spec.seeds)
+
+
+def check_size(spec: SweepSpec, max_runs: int) -> None:
+    n = spec_size(spec)
+    if n > max_runs:
+        raise ConfigError(f"spec '{spec.name}' expands to {n:,} runs, more than the limit of {max_runs:,}; "
+                          "split the spec or raise --max-runs")
 @dataclass(frozen=True, kw_only=True)
 class Job:
     """One process: a group of runs (offline: several shifts batched) with their run keys."""
@@ -217,6 +266,8 @@ class Job:
     run_keys: tuple[str, ...]
     """One per member/policy, in member order."""
     labels: tuple[str, ...]
+    allow_reshift: bool = False
+    """The spec's permission to shift relabeled data; not part of :attr:`key` (it changes no number)."""
 
     @property
     def key(self) -> str:
@@ -330,16 +381,27 @@ def select(spec: SweepSpec, only: Mapping[str, Sequence[str]] | None = None) -> 
 
 
 def plan(spec: SweepSpec, results: str | os.PathLike[str],
-         only: Mapping[str, Sequence[str]] | None = None) -> tuple[list[Job], int]:
-    """Jobs for the (selected) runs not yet completed, and how many were skipped as done."""
+         only: Mapping[str, Sequence[str]] | None = None, *, stale: list[str] | None = None) -> tuple[list[Job], int]:
+    """Jobs for the (selected) runs not yet completed, and how many were skipped as done.
+
+    A run counts as done only when its index entry says ``completed`` *and* its run record
+    exists, loads and says ``completed`` under the same run key: the files, not the index,
+    are the truth (a deleted or damaged ``runs/<key>/`` is trained again, and its key is
+    appended to ``stale``).
+    """
     index = Path(results) / "index"
     todo, skipped = [], 0
     groups: dict[str, list[dict[str, Any]]] = {}
+    found: dict[Path, set[str]] = {}
     for single in select(spec, only):
         key = run_key(single)
-        if _index_status(index / f"{key}.idx") == "completed":
-            skipped += 1
-            continue
+        entry = _index_entry(index / f"{key}.idx")
+        if entry is not None and entry.get("status") == "completed":
+            if _record_done(Path(results), entry, found):
+                skipped += 1
+                continue
+            if stale is not None:
+                stale.append(key)
         single = {**single, "_key": key}
         if single["kind"] == "offline":
             g = config_hash({k: v for k, v in single.items() if k not in ("shift", "_key")})
@@ -350,15 +412,46 @@ def plan(spec: SweepSpec, results: str | os.PathLike[str],
     # (a few seeds of everything) rather than every seed of the first cells.
     ordered = sorted(groups.values(), key=lambda members: members[0]["seed"])  # stable within a seed
     for members in ordered:
-        todo.append(_job(members))
+        todo.append(dataclasses.replace(_job(members), allow_reshift=spec.allow_reshift))
     return todo, skipped
 
 
-def _index_status(path: Path) -> str | None:
+def _index_entry(path: Path) -> dict[str, Any] | None:
     try:
-        return json.loads(path.read_text()).get("status")
-    except (FileNotFoundError, json.JSONDecodeError, AttributeError):
+        entry = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):  # missing, unreadable, not JSON (UnicodeDecodeError is one)
         return None
+    return entry if isinstance(entry, dict) else None
+
+
+def _index_status(path: Path) -> str | None:
+    entry = _index_entry(path)
+    return None if entry is None else entry.get("status")
+
+
+def _record_done(results: Path, entry: Mapping[str, Any], cache: dict[Path, dict[int, str]]) -> bool:
+    """Does the job folder an index entry points to hold a valid, completed record of its policy?
+
+    Entries name the folder and the policy index; newer ones also the record's own run key.
+    """
+    from offshift.records import RecordError, RunRecord
+
+    rel, policy = entry.get("record"), entry.get("policy_index")
+    if not isinstance(rel, str) or Path(rel).is_absolute() or ".." in Path(rel).parts or not isinstance(policy, int):
+        return False
+    folder = results / rel / "records"
+    if folder not in cache:
+        done: dict[int, str] = {}
+        for f in sorted(folder.glob("*.json")) if folder.is_dir() else ():
+            try:
+                rec = RunRecord.load(f)
+            except RecordError:
+                continue
+            if rec.status == "completed" and rec.final is not None:
+                done[rec.policy_index] = rec.run_key
+        cache[folder] = done
+    have = cache[folder].get(policy)
+    return have is not None and entry.get("record_key", have) == have
 
 
 def _job(members: Sequence[Mapping[str, Any]]) -> Job:
@@ -485,16 +578,17 @@ def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, comman
     if not lock.acquire():
         return {"job": job.key, "status": "busy"}
     try:
-        if all(_index_status(index / f"{k}.idx") == "completed" for k in job.run_keys):
+        entries = [_index_entry(index / f"{k}.idx") for k in job.run_keys]
+        if all(e is not None and e.get("status") == "completed" and _record_done(Path(results), e, {}) for e in entries):
             return {"job": job.key, "status": "elsewhere"}  # finished by another sweep meanwhile
         try:
-            records = _train(job, out, command)
+            records = _train(job, out, command, allow_reshift=job.allow_reshift)
             statuses = [r.status for r in records]
             for key, rec in zip(job.run_keys, records):
                 write_json_atomic(
                     index / f"{key}.idx",
                     {"status": rec.status, "record": str(Path("runs") / job.key), "policy_index": rec.policy_index,
-                     "labels": list(job.labels), "error": rec.error},
+                     "record_key": rec.run_key, "labels": list(job.labels), "error": rec.error},
                 )
             status = "completed" if all(s == "completed" for s in statuses) else "failed"
             return {"job": job.key, "status": status}
@@ -515,24 +609,30 @@ def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, comman
         lock.release()
 
 
-def _train(job: Job, out: Path, command: str | None) -> list[Any]:
+def _train(job: Job, out: Path, command: str | None, *, allow_reshift: bool = False) -> list[Any]:
     p = dict(job.params)
+    p["overrides"] = _tuples(p["overrides"])
     if job.kind == "offline":
         from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
 
         trainer = TrainerConfig(batch_size=_batch_size(p["algo"], p["preset"], p["overrides"]), **p.pop("trainer"))
         run = OfflineRunConfig(trainer=trainer, **{**p, "shifts": tuple(p["shifts"])})
-        return train_offline(run, out, resume=True, progress=False, command=command)
+        return train_offline(run, out, resume=True, progress=False, command=command, allow_reshift=allow_reshift)
     from offshift.online import OnlineRunConfig, train_online
 
     return train_online(OnlineRunConfig(**p), out, resume=True, progress=False, command=command)
+
+
+def _tuples(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """TOML/JSON lists as the tuples Config fields take (``actor_hidden = [64, 64]``)."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in dict(overrides).items()}
 
 
 def _batch_size(algo: str, preset: str, overrides: Mapping[str, Any]) -> int:
     from offshift.algos.registry import algorithm_module
     from offshift.train import build_algo_config
 
-    cfg, _ = build_algo_config(algorithm_module(algo, kind="offline"), preset, overrides, None)
+    cfg, _ = build_algo_config(algorithm_module(algo, kind="offline"), preset, _tuples(overrides), None)
     return int(cfg.batch_size)
 
 
@@ -639,13 +739,25 @@ def progress_line(name: str, result: Mapping[str, Any], counts: Mapping[str, int
 def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *, workers: int = 1,
           threads: int | None = None, executor: str = "local", address: str | None = None, command: str | None = None,
           progress: bool | None = None, dry_run: bool = False,
-          only: Mapping[str, Sequence[str]] | None = None) -> dict[str, Any]:
-    """Plan and run a sweep (or the slice ``only`` selects); return counts and the jobs' results."""
-    spec = load_spec(spec_path)
+          only: Mapping[str, Sequence[str]] | None = None, max_runs: int = MAX_RUNS) -> dict[str, Any]:
+    """Plan and run a sweep (or the slice ``only`` selects); return counts and the jobs' results.
+
+    Before the first job: the spec's size is checked against ``max_runs``, the results folder
+    must be a writable folder, and every dataset (offline) or env and algorithm (online) the
+    jobs need is loaded once, so a typo or a bad file fails here with one line, not in each job.
+    """
+    spec = load_spec(spec_path, max_runs=max_runs)
     results = str(results)
-    jobs, skipped = plan(spec, results, only)
+    _check_results_folder(Path(results), create=not dry_run)
+    stale: list[str] = []
+    jobs, skipped = plan(spec, results, only, stale=stale)
+    check_inputs(spec, jobs, spec_path)
     total_runs = sum(len(j.run_keys) for j in jobs) + skipped
-    summary: dict[str, Any] = {"spec": spec.name, "runs": total_runs, "skipped": skipped, "jobs": len(jobs)}
+    summary: dict[str, Any] = {"spec": spec.name, "runs": total_runs, "skipped": skipped, "jobs": len(jobs),
+                               "stale": stale}
+    if stale:
+        print(f"sweep {spec.name}: {len(stale)} run(s) marked completed in {results}/index have no valid completed "
+              "record under runs/ (deleted or damaged); training them again", file=sys.stderr)
     if dry_run:
         summary["plan"] = [j.describe() for j in jobs]
         return summary
@@ -682,6 +794,76 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
     summary.update(counts)
     summary["results"] = res
     return summary
+
+
+def _check_results_folder(results: Path, *, create: bool) -> None:
+    """The results folder must be a folder this process can write (probe with a file, as root ignores modes)."""
+    if results.exists() and not results.is_dir():
+        raise ConfigError(f"--results {results}: is a file, expected a results folder")
+    if not create:
+        return
+    try:
+        (results / "index").mkdir(parents=True, exist_ok=True)
+        probe = results / "index" / f".probe-{os.getpid()}"
+        with open(probe, "w") as f:
+            f.write("ok")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"--results {results}: cannot write there ({exc.strerror or exc})") from None
+
+
+def check_inputs(spec: SweepSpec, jobs: Sequence[Job], spec_path: str | os.PathLike[str] = "spec") -> None:
+    """Load each dataset the offline jobs train on once (and check the double-shift rule), make each
+    online env once and check it suits each arm's algorithm; raise the first problem, naming the spec."""
+    from offshift.errors import DatasetError
+
+    shifting: dict[str, bool] = {}
+    online: dict[str, set[str]] = {}
+    configs: set[str] = set()
+    for j in jobs:
+        p = j.params
+        if j.kind == "offline" and p["algo"] not in configs:  # presets and overrides make a valid Config
+            configs.add(p["algo"])
+            try:
+                _batch_size(p["algo"], p["preset"], p["overrides"])
+            except ConfigError as exc:
+                raise ConfigError(f"{spec_path}: overrides.{p['algo']}: {exc}") from None
+        if j.kind == "offline":
+            moves = float(p["scale"]) != 1.0 or any(float(b) != 0.0 for b in p["shifts"])
+            shifting[p["dataset"]] = shifting.get(p["dataset"], False) or moves
+        else:
+            online.setdefault(p["env_id"], set()).add(p["algo"])
+    if shifting:
+        from offshift.data.io import load
+        from offshift.relabel import check_reshift
+
+        for ds, moves in shifting.items():
+            try:
+                data = load(ds)
+            except DatasetError as exc:
+                raise DatasetError(f"{spec_path}: datasets: {exc}") from None
+            check_reshift(data.meta, shifting=moves, allow=spec.allow_reshift, where=data.meta.source or ds,
+                          how="set allow_reshift = true in the spec")
+            if len(data) == 0:
+                raise DatasetError(f"{spec_path}: datasets: {data.meta.source or ds}: has no transitions")
+            del data
+    if online:
+        from offshift.envs import check_algorithm_spaces, env_spaces, make_env
+
+        for env_id, algos in online.items():
+            try:
+                env = make_env(env_id)
+            except ConfigError as exc:
+                raise ConfigError(f"{spec_path}: envs: {exc}") from None
+            try:
+                spaces = env_spaces(env)
+            finally:
+                env.close()
+            for algo in sorted(algos):
+                try:
+                    check_algorithm_spaces(algo, spaces, env_id)
+                except ConfigError as exc:
+                    raise ConfigError(f"{spec_path}: arms: {exc}") from None
 
 
 def iter_index(results: str | os.PathLike[str]) -> Iterable[tuple[str, Mapping[str, Any]]]:

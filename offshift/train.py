@@ -840,11 +840,13 @@ def train_offline(
     module: Any = None,
     command: str | None = None,
     on_step: Callable[[int], None] | None = None,
+    allow_reshift: bool = False,
 ) -> list[RunRecord]:
     """Load → relabel into the buffer → train M members → one record per member (see module doc).
 
     ``data`` (a :class:`Transitions`) skips loading ``run.dataset``; ``module`` replaces the
-    registry's algorithm module (tests, plug-ins).
+    registry's algorithm module (tests, plug-ins). Data whose provenance already records a
+    relabel is not shifted again (b != 0 or k != 1) unless ``allow_reshift``.
     """
     from offshift.algos.registry import Spaces, algorithm_module
     from offshift.buffer import reward_columns
@@ -859,6 +861,10 @@ def train_offline(
 
         data = load(run.dataset)
     where = data.meta.source or run.dataset
+    from offshift.relabel import check_reshift, total_transform
+
+    shifting = run.scale != 1.0 or any(b != 0.0 for b in run.shifts)
+    check_reshift(data.meta, shifting=shifting, allow=allow_reshift, where=where)
     env_id = run.env_id or data.meta.env_id
     if not env_id:
         raise ConfigError(f"{where}: dataset names no environment; pass --env")
@@ -923,6 +929,7 @@ def train_offline(
             shift=b,
             shifts=run.shifts,
             scale=run.scale,
+            reward_transform=total_transform(data.meta, shift=b, scale=run.scale),
             terminal_mode=run.terminal_mode,
             gamma=gamma,
             shift_via=run.shift_via,

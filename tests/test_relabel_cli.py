@@ -92,7 +92,7 @@ def test_format_conversion_and_derived_names(tmp_path, minari_root):
     assert main(["relabel", "tests/conv-v0", "--shift", "-1", "--out", str(out)]) == 0
     b = od.load(str(out))
     assert b.meta.dataset_id is None and b.meta.provenance[-1]["source"] == "tests/conv-v0"
-    assert main(["relabel", str(out), "--shift", "1", "--format", "minari"]) == 0
+    assert main(["relabel", str(out), "--shift", "1", "--format", "minari", "--allow-reshift"]) == 0  # a second shift
     assert od.load("offshift/conv-shift-plus1-v0").checksum() == relabel(b, shift=1.0).checksum()
     for tag in (shift_tag(8.0), shift_tag(-0.5, 2.0, "absorbing", 0.99), shift_tag(1e-5)):
         assert is_dataset_id(f"offshift/hopper-random-{tag}-v0"), tag

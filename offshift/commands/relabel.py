@@ -13,7 +13,7 @@ from pathlib import Path
 
 from offshift.data.io import Resolved
 from offshift.errors import ConfigError, DatasetError
-from offshift.relabel import TERMINAL_MODES, check_shift_args
+from offshift.relabel import TERMINAL_MODES, check_reshift, check_shift_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -54,6 +54,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--force", action="store_true", help="replace an existing DEST")
     p.add_argument("--allow-nonfinite", action="store_true", help="accept NaN/inf rewards in SOURCE")
+    p.add_argument(
+        "--allow-reshift",
+        action="store_true",
+        help="relabel SOURCE even if its provenance already records a relabel (the shifts compose)",
+    )
     p.set_defaults(func=run)
 
 
@@ -127,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
         _check_writable(target)
 
     data = io.load(args.source, allow_nonfinite=args.allow_nonfinite)
+    check_reshift(data.meta, shifting=True, allow=args.allow_reshift, where=str(src.path or args.source))
     new = relabel(data, shift=args.shift, scale=args.scale, terminal_mode=args.terminal_mode, gamma=args.gamma)
     if fmt == "minari":
         attrs = dict(new.meta.attrs)

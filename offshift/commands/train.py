@@ -61,6 +61,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--log-every", type=int, default=1000)
     p.add_argument("--env", default=None, help="evaluation env id (default: the dataset's)")
     p.add_argument("--max-episode-steps", type=int, default=None, help="evaluation episode limit (default: the env's)")
+    p.add_argument(
+        "--allow-reshift",
+        action="store_true",
+        help="shift data whose provenance already records a relabel (the shifts compose; the record says the total)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings; a larger --steps extends a finished run)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR")
@@ -140,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
         resume=args.resume,
         progress=False if args.no_progress else None,
         command=command,
+        allow_reshift=args.allow_reshift,
     )
     print(format_table(records))
     print(f"records: {args.out}/records/")
