@@ -27,10 +27,10 @@ ATOL = 1e-6
 
 
 def linear_from(layer: nn.Module, m: int, cols: slice = slice(None)) -> nn.Linear:
-    """Member ``m`` of a vectorized layer (``weight [M, in, out]``) as an ``nn.Linear`` (float64)."""
+    """Member ``m`` of a vectorized layer (``weight [M, in, out]``) as an ``nn.Linear`` of its dtype."""
     w = layer.weight.detach()[m][:, cols]  # [in, out']
     b = layer.bias.detach()[m, 0][cols]  # [out']
-    lin = nn.Linear(w.shape[0], w.shape[1]).double()
+    lin = nn.Linear(w.shape[0], w.shape[1]).to(w.dtype)
     with torch.no_grad():
         lin.weight.copy_(w.T)
         lin.bias.copy_(b)
@@ -64,8 +64,12 @@ class Pairs:
             assert diff <= atol, f"{when}: {name} differs from the reference by {diff:.3g}"
 
     def assert_adam_close(self, ours: torch.optim.Optimizer, refs: list[torch.optim.Optimizer], when: str,
-                          atol: float = ATOL) -> None:
-        """First and second Adam moments and step counts of every mirrored parameter of ``ours``."""
+                          atol: float = ATOL, grad_scale: float = 1.0) -> None:
+        """First and second Adam moments and step counts of every mirrored parameter of ``ours``.
+
+        ``grad_scale``: offshift's loss is this constant times the reference's (its moments
+        are then ``grad_scale`` and ``grad_scale**2`` times the reference's).
+        """
         ref_state = {}
         for opt in refs:
             ref_state.update({id(p): s for p, s in opt.state.items()})
@@ -79,8 +83,8 @@ class Pairs:
             if not a:
                 continue
             assert float(a["step"]) == float(b["step"]), f"{when}: {name} Adam step {a['step']} != {b['step']}"
-            for key in ("exp_avg", "exp_avg_sq"):
-                diff = (view(a[key]) - b[key]).abs().max().item()
+            for key, c in (("exp_avg", grad_scale), ("exp_avg_sq", grad_scale**2)):
+                diff = (view(a[key]) - c * b[key]).abs().max().item()
                 assert diff <= atol, f"{when}: {name} Adam {key} differs from the reference by {diff:.3g}"
             checked += 1
         assert checked or not any(ours.state.values()), f"{when}: no Adam state compared"
