@@ -8,6 +8,13 @@ Initialisation is per member from an explicit ``torch.Generator`` each, drawn ex
 ``torch.nn.Linear`` draws (Kaiming-uniform weights, fan-in uniform bias). Passing M
 generators seeded alike gives M identical members -- what a paired shift sweep wants, so
 that the shift is the only difference; seeding them differently gives an ensemble.
+
+``init="rlkit"`` (opt-in) is the scheme of rlkit's ``Mlp`` as CQL's authors ran it
+(aviralkumar2907/CQL ``d4rl/rlkit/torch/networks.py`` lines 27-64 and
+``pytorch_util.py`` lines 17-26): hidden weights ``U(+-1/sqrt(size[0]))`` of the
+``[out, in]`` weight -- ``fanin_init`` takes ``size[0]``, which for an ``nn.Linear`` weight is
+the number of *outputs* -- hidden biases 0.1, and the last layer's weight and bias
+``U(+-init_w)``. It is drawn from the same per-member generators, in the same layer order.
 """
 
 from __future__ import annotations
@@ -59,13 +66,38 @@ class VectorizedLinear(nn.Module):
             self.weight[m].copy_(w.T)
             self.bias[m, 0].copy_(b)
 
+    @torch.no_grad()
+    def reset_parameters_uniform(
+        self, generators: Sequence[torch.Generator], weight_bound: float, bias: float | None = None,
+        *, bias_bound: float | None = None,
+    ) -> None:
+        """Weights ``U(+-weight_bound)`` drawn in ``nn.Linear``'s ``[out, in]`` layout; biases
+        the constant ``bias``, or ``U(+-bias_bound)`` drawn after the weight (one of the two)."""
+        assert len(generators) == self.members
+        assert (bias is None) != (bias_bound is None), "give a constant bias or a bias bound"
+        for m, g in enumerate(generators):
+            w = torch.empty(self.out_features, self.in_features).uniform_(-weight_bound, weight_bound, generator=g)
+            self.weight[m].copy_(w.T)
+            if bias_bound is not None:
+                self.bias[m, 0].copy_(torch.empty(self.out_features).uniform_(-bias_bound, bias_bound, generator=g))
+            else:
+                self.bias[m].fill_(bias)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         assert x.dim() == 3 and x.shape[0] == self.members, (x.shape, self.members)
         return torch.baddbmm(self.bias, x, self.weight)  # [M, B, out]
 
 
+INIT_SCHEMES = ("torch", "rlkit")
+RLKIT_HIDDEN_BIAS = 0.1  # rlkit Mlp b_init_value (networks.py line 31)
+
+
 class VectorizedMLP(nn.Module):
-    """An MLP per member: ``[M, B, in] -> [M, B, out]``, ReLU between layers."""
+    """An MLP per member: ``[M, B, in] -> [M, B, out]``, ReLU between layers.
+
+    ``init``: ``"torch"`` (default, ``nn.Linear``'s draws) or ``"rlkit"`` (see the module
+    docstring; ``init_w`` is the last layer's bound, rlkit's ``Mlp(init_w=...)``).
+    """
 
     def __init__(
         self,
@@ -76,14 +108,23 @@ class VectorizedMLP(nn.Module):
         generators: Sequence[torch.Generator],
         *,
         activation: type[nn.Module] = nn.ReLU,
+        init: str = "torch",
+        init_w: float = 3e-3,
     ) -> None:
         super().__init__()
+        if init not in INIT_SCHEMES:
+            raise ValueError(f"init must be one of {', '.join(INIT_SCHEMES)}, got {init!r}")
         sizes = [in_features, *hidden, out_features]
         self.layers = nn.ModuleList(VectorizedLinear(a, b, members) for a, b in zip(sizes[:-1], sizes[1:]))
         self.activation = activation()
         self.members = members
-        for layer in self.layers:
-            layer.reset_parameters(generators)
+        for i, layer in enumerate(self.layers):
+            if init == "torch":
+                layer.reset_parameters(generators)
+            elif i < len(self.layers) - 1:  # rlkit hidden layer: ptu.fanin_init(fc.weight), bias 0.1
+                layer.reset_parameters_uniform(generators, 1.0 / math.sqrt(layer.out_features), RLKIT_HIDDEN_BIAS)
+            else:  # rlkit last_fc: weight and bias U(-init_w, init_w)
+                layer.reset_parameters_uniform(generators, init_w, bias_bound=init_w)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer in self.layers[:-1]:

@@ -779,8 +779,16 @@ class OfflineRunConfig:
 _DISCOUNT_FIELDS = ("discount", "gamma")
 
 
-def build_algo_config(module: Any, preset: str, overrides: Mapping[str, Any], gamma: float | None) -> tuple[Any, float]:
-    """``module.Config`` from a preset, overrides and an optional discount; returns (config, discount)."""
+def build_algo_config(
+    module: Any, preset: str, overrides: Mapping[str, Any], gamma: float | None, *, steps: int | None = None
+) -> tuple[Any, float]:
+    """``module.Config`` from a preset, overrides and an optional discount; returns (config, discount).
+
+    Warm-ups given as a fraction of the budget (``module.WARMUP_FIELDS``: count field ->
+    fraction field, e.g. CQL's ``policy_eval_start`` <- ``policy_eval_fraction``) become
+    counts ``round(fraction * steps)`` when the run's budget ``steps`` is given; an explicit
+    count in ``overrides`` (``--set policy_eval_start=N``) replaces a preset's fraction.
+    """
     presets = getattr(module, "PRESETS", {})
     if preset not in presets:
         raise ConfigError(f"unknown preset '{preset}' for {module.__name__}; choose one of {', '.join(sorted(presets))}")
@@ -789,6 +797,15 @@ def build_algo_config(module: Any, preset: str, overrides: Mapping[str, Any], ga
     unknown = sorted(set(values) - fields)
     if unknown:
         raise ConfigError(f"unknown {module.__name__}.Config field(s): {', '.join(unknown)}")
+    for count, fraction in getattr(module, "WARMUP_FIELDS", {}).items():
+        if fraction is None:
+            continue
+        if count in overrides:
+            if overrides.get(fraction) is not None:
+                raise ConfigError(f"{count}={overrides[count]} and {fraction}={overrides[fraction]} both set; give one")
+            values[fraction] = None  # the explicit count is the warm-up
+        if values.get(fraction) is not None and steps is not None:
+            values[count] = round(float(values[fraction]) * steps)
     name = next((f for f in _DISCOUNT_FIELDS if f in fields), None)
     if gamma is not None:
         if name is None:
@@ -801,6 +818,18 @@ def build_algo_config(module: Any, preset: str, overrides: Mapping[str, Any], ga
     if discount is None:
         raise ConfigError(f"{module.__name__}.Config has no discount field (one of {_DISCOUNT_FIELDS})")
     return config, float(discount)
+
+
+def check_warmup(what: str, warmup: int, budget: int) -> None:
+    """Refuse a run whose budget of ``budget`` updates ends inside (or at the end of) a warm-up
+    of ``warmup`` updates: nothing after the warm-up would be trained, so every shift of a sweep
+    would give the same result. ``what`` names the field, e.g. ``cql.policy_eval_start``."""
+    if warmup > 0 and budget <= warmup:
+        raise ConfigError(
+            f"{what}={warmup:,}: the run's budget of {budget:,} updates (--steps) ends inside this warm-up, "
+            f"so nothing after it is trained; raise --steps above {warmup:,} or shorten the warm-up "
+            f"(--set {what.rsplit('.', 1)[-1]}=N)"
+        )
 
 
 def check_dataset_env(data: Any, env: Any, *, algo: str, where: str, atol: float = 1e-4) -> None:
@@ -854,7 +883,7 @@ def train_offline(
     from offshift.records import DatasetInfo, config_hash
 
     module = module if module is not None else algorithm_module(run.algo, kind="offline")
-    algo_config, gamma = build_algo_config(module, run.preset, run.overrides, run.gamma)
+    algo_config, gamma = build_algo_config(module, run.preset, run.overrides, run.gamma, steps=run.trainer.steps)
     device = resolve_device(run.trainer.device)
     if data is None:
         from offshift.data.io import load
@@ -874,6 +903,8 @@ def train_offline(
         spaces = Spaces.from_gym(env.observation_space, env.action_space)
     finally:
         env.close()
+    for name in getattr(module, "WARMUP_FIELDS", {}):
+        check_warmup(f"{run.algo}.{name}", getattr(algo_config, name), run.trainer.steps)
 
     M = len(run.shifts)
     if run.shift_via == "relabel":

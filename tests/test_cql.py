@@ -1,5 +1,7 @@
-"""CQL(H): defaults, validation, the fast regulariser against a plain loop, one update, BC warm-up,
-Lagrange and entropy switches, determinism, resume, acting."""
+"""CQL(H): defaults, presets and their sources, rlkit's initialisation, the warm-up as a fraction of
+the budget, validation, the fast regulariser against a plain loop, one update, BC warm-up, Lagrange and
+entropy switches, determinism, resume, acting. (The update against an rlkit-structured reference:
+test_reference_cql.py.)"""
 
 from __future__ import annotations
 
@@ -26,11 +28,118 @@ def test_defaults_are_the_authors():
     assert (c.min_q_weight, c.num_random, c.temperature) == (5.0, 10, 1.0)
     assert (c.with_lagrange, c.policy_eval_start, c.automatic_entropy_tuning, c.deterministic_backup) == (
         False, 40_000, True, True)
+    assert c.network_init == "rlkit" and c.policy_eval_fraction is None
     agent = cql.make(c, SPACES, members=1, seed=0)
     assert agent.target_entropy == -SPACES.action_dim
     assert agent.random_log_density == pytest.approx(math.log(0.5**SPACES.action_dim))
     assert agent.alpha_optimizer.param_groups[0]["lr"] == c.actor_lr  # rlkit: alpha lr = policy lr
     assert agent.alpha_prime_optimizer.param_groups[0]["lr"] == c.critic_lr  # alpha' lr = qf lr
+
+
+def test_presets_say_whose_settings_they_are():
+    """paper = the reward-shifting release (Offline-CQL/README.md:37), cql-authors = Config()
+    (aviralkumar2907/CQL README), small = paper at width 64, same depth, warm-up a fraction."""
+    paper = cql.Config(**cql.PRESETS["paper"])
+    assert (paper.with_lagrange, paper.lagrange_thresh, paper.min_q_weight, paper.actor_lr) == (True, 5.0, 5.0, 1e-4)
+    assert (paper.policy_eval_start, paper.deterministic_backup, paper.network_init) == (40_000, True, "rlkit")
+    assert cql.PRESETS["cql-authors"] == {} and not cql.Config(**cql.PRESETS["cql-authors"]).with_lagrange
+    small = cql.Config(**cql.PRESETS["small"])
+    assert len(small.actor_hidden) == len(paper.actor_hidden) and len(small.critic_hidden) == len(paper.critic_hidden)
+    assert set(small.actor_hidden) == set(small.critic_hidden) == {64}
+    assert small.policy_eval_fraction == cql.SMALL_WARMUP_FRACTION == 0.08
+    differ = {f for f in cql.PRESETS["small"] if getattr(small, f) != getattr(paper, f)}
+    assert differ == {"actor_hidden", "critic_hidden", "policy_eval_fraction"}
+    assert set(cql.WARMUP_FIELDS) == {"policy_eval_start"}
+
+
+def test_rlkit_init_is_fanin_init_on_the_out_dimension_and_members_are_identical():
+    """rlkit's ptu.fanin_init takes size[0] of an nn.Linear weight [out, in] (= out_features),
+    hidden biases 0.1, last layers U(+-3e-3) (critic) and U(+-1e-3) (policy heads)."""
+    from offshift.nets import VectorizedMLP, member_generators
+
+    net = VectorizedMLP(5, (7, 9), 2, 3, member_generators(0, 3, shared=True, stream=4), init="rlkit", init_w=0.01)
+    g = member_generators(0, 1, shared=True, stream=4)[0]
+    for i, (n_in, n_out) in enumerate([(5, 7), (7, 9), (9, 2)]):
+        w = torch.empty(n_out, n_in)  # nn.Linear's layout, drawn as rlkit does
+        bound = 1.0 / math.sqrt(w.size(0)) if i < 2 else 0.01
+        w.uniform_(-bound, bound, generator=g)
+        b = torch.full((n_out,), 0.1) if i < 2 else torch.empty(n_out).uniform_(-0.01, 0.01, generator=g)
+        layer = net.layers[i]
+        for m in range(3):
+            assert torch.equal(layer.weight[m], w.T) and torch.equal(layer.bias[m, 0], b), (i, m)
+    agent = cql.make(tiny_config(cql, actor_hidden=(300, 300), critic_hidden=(300, 300)), SPACES, members=2, seed=0)
+    (a0, a1, a2), (c0, c1, c2) = agent.actor.net.layers, agent.critic.layers
+    for hidden in (a0, a1, c0, c1):
+        assert hidden.weight.abs().max() <= 1 / math.sqrt(300) and torch.all(hidden.bias == 0.1)
+        assert hidden.weight.abs().max() > 0.9 / math.sqrt(300)  # the bound is 1/sqrt(out), not 1/sqrt(in)
+    assert 0.9e-3 < max(a2.weight.abs().max(), a2.bias.abs().max()) <= 1e-3
+    assert 2.7e-3 < max(c2.weight.abs().max(), c2.bias.abs().max()) <= 3e-3
+    torch_agent = cql.make(tiny_config(cql, network_init="torch"), SPACES, members=1, seed=0)
+    assert torch_agent.critic.layers[0].bias.abs().max() < 1 / math.sqrt(5)  # nn.Linear's fan-in bias
+
+
+def test_default_init_is_nn_linear_bit_for_bit():
+    """BCQ, TD3 and DQN use the default scheme: it must stay torch.nn.Linear's draws exactly."""
+    from offshift.nets import VectorizedMLP, member_generators
+
+    net = VectorizedMLP(5, (7,), 3, 2, member_generators(1, 2, shared=True, stream=9))
+    g = member_generators(1, 1, shared=True, stream=9)[0]
+    torch.manual_seed(0)
+    for i, (n_in, n_out) in enumerate([(5, 7), (7, 3)]):
+        ref = torch.nn.Linear(n_in, n_out)
+        torch.nn.init.kaiming_uniform_(ref.weight, a=math.sqrt(5), generator=g)
+        torch.nn.init.uniform_(ref.bias, -1 / math.sqrt(n_in), 1 / math.sqrt(n_in), generator=g)
+        for m in range(2):
+            assert torch.equal(net.layers[i].weight[m], ref.weight.T) and torch.equal(net.layers[i].bias[m, 0], ref.bias)
+
+
+def test_warmup_fraction_resolves_against_the_budget_and_an_explicit_count_wins():
+    from offshift.train import build_algo_config
+
+    cfg, _ = build_algo_config(cql, "small", {}, None, steps=3000)
+    assert (cfg.policy_eval_start, cfg.policy_eval_fraction) == (240, 0.08)
+    cfg, _ = build_algo_config(cql, "small", {"policy_eval_start": 7}, None, steps=3000)
+    assert (cfg.policy_eval_start, cfg.policy_eval_fraction) == (7, None)
+    cfg, _ = build_algo_config(cql, "paper", {"policy_eval_fraction": 0.25}, None, steps=1000)
+    assert cfg.policy_eval_start == 250
+    cfg, _ = build_algo_config(cql, "paper", {}, None, steps=1000)
+    assert cfg.policy_eval_start == 40_000  # a fixed count: checked, not scaled
+    with pytest.raises(ConfigError, match="both set"):
+        build_algo_config(cql, "small", {"policy_eval_start": 7, "policy_eval_fraction": 0.1}, None, steps=100)
+    with pytest.raises(ConfigError, match="policy_eval_fraction"):
+        cql.Config(policy_eval_fraction=1.0)
+
+
+def test_check_warmup_names_the_field_and_the_numbers():
+    from offshift.train import check_warmup
+
+    check_warmup("cql.policy_eval_start", 240, 3000)
+    check_warmup("cql.policy_eval_start", 0, 1)
+    for budget in (300, 40_000):
+        with pytest.raises(ConfigError) as exc:
+            check_warmup("cql.policy_eval_start", 40_000, budget)
+        msg = str(exc.value)
+        assert "cql.policy_eval_start=40,000" in msg and f"{budget:,} updates" in msg and "\n" not in msg
+
+
+def test_cli_refuses_a_budget_that_ends_inside_the_warm_up(tmp_path, capsys):
+    """The issue's command: the paper preset's 40,000-update warm-up against --steps 300."""
+    from cli_helpers import assert_one_line_error, run_cli
+    from test_train import pendulum_data
+
+    from offshift.data import save
+
+    save(pendulum_data(episodes=2, length=10), str(tmp_path / "p.hdf5"))
+    argv = ["train", "--algo", "cql", "--dataset", str(tmp_path / "p.hdf5"), "--shifts", "-8,0,1,8,20,50",
+            "--steps", "300", "--out", str(tmp_path / "out"), "--no-progress"]
+    code, _, err = run_cli(argv, capsys)
+    assert_one_line_error(code, err, "train", "cql.policy_eval_start=40,000")
+    assert "300 updates" in err and not (tmp_path / "out" / "records").exists()
+    # small resolves its fraction: 0.08 * 3 = 0 warm-up updates, so the same budget scale runs
+    code, _, err = run_cli([*argv[:-5], "--steps", "3", "--preset", "small", "--set", "actor_hidden=[8]",
+                            "--set", "critic_hidden=[8]", "--batch-size", "8", "--eval-episodes", "1",
+                            "--max-episode-steps", "5", "--out", str(tmp_path / "ok"), "--no-progress"], capsys)
+    assert code == 0, err
 
 
 @pytest.mark.parametrize("name", sorted(cql.PRESETS))

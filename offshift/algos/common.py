@@ -103,17 +103,30 @@ def uniform(shape: Sequence[int], low: float, high: float, g: torch.Generator, l
 
 # -- networks -----------------------------------------------------------------------------
 def make_mlp(
-    in_dim: int, hidden: Sequence[int], out_dim: int, members: int, *, seed: int, stream: int
+    in_dim: int, hidden: Sequence[int], out_dim: int, members: int, *, seed: int, stream: int,
+    init: str = "torch", init_w: float = 3e-3,
 ) -> VectorizedMLP:
-    """``members`` identical MLPs (shared seeding): member m equals the single run's network."""
-    return VectorizedMLP(in_dim, hidden, out_dim, members, member_generators(seed, members, shared=True, stream=stream))
+    """``members`` identical MLPs (shared seeding): member m equals the single run's network.
+
+    ``init``/``init_w``: the scheme of :class:`~offshift.nets.VectorizedMLP` (default ``nn.Linear``'s).
+    """
+    gens = member_generators(seed, members, shared=True, stream=stream)
+    return VectorizedMLP(in_dim, hidden, out_dim, members, gens, init=init, init_w=init_w)
 
 
-def make_twin_critic(in_dim: int, hidden: Sequence[int], members: int, *, seed: int) -> VectorizedMLP:
+# rlkit's last-layer bounds (aviralkumar2907/CQL d4rl/rlkit/torch/networks.py line 27: Mlp
+# init_w=3e-3 for the critics; sac/policies.py line 45: TanhGaussianPolicy init_w=1e-3).
+RLKIT_CRITIC_INIT_W = 3e-3
+RLKIT_POLICY_INIT_W = 1e-3
+
+
+def make_twin_critic(
+    in_dim: int, hidden: Sequence[int], members: int, *, seed: int, init: str = "torch"
+) -> VectorizedMLP:
     """Q1 and Q2 of every member as one MLP with ``2*members`` members (Q1s first)."""
     gens = member_generators(seed, members, shared=True, stream=STREAM_CRITIC_1)
     gens += member_generators(seed, members, shared=True, stream=STREAM_CRITIC_2)
-    return VectorizedMLP(in_dim, hidden, 1, 2 * members, gens)
+    return VectorizedMLP(in_dim, hidden, 1, 2 * members, gens, init=init, init_w=RLKIT_CRITIC_INIT_W)
 
 
 def mlp_forward(
@@ -178,13 +191,19 @@ class TanhGaussianActor(nn.Module):
     """``obs [M, B, O] -> (mean, log_std) [M, B, A]``; actions ``max_action * tanh(u)``, u ~ N(mean, std).
 
     rlkit's TanhGaussianPolicy has a shared trunk with a mean head and a log-std head;
-    one output layer of width ``2A`` is the same function class (it differs only in how the
-    last layer's initial weights are drawn). log_std is clamped to [-5, 2] as in rlkit.
+    one output layer of width ``2A`` is the same function class (columns ``[:A]`` are rlkit's
+    ``last_fc``, ``[A:]`` its ``last_fc_log_std``). With ``init="rlkit"`` both heads are drawn
+    ``U(+-1e-3)`` as in rlkit (policies.py lines 45-63), the trunk as rlkit's Mlp; the
+    default draws the whole layer as ``nn.Linear`` does. log_std is clamped to [-5, 2] as in rlkit.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], members: int, *, seed: int, max_action: float):
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden: Sequence[int], members: int, *, seed: int, max_action: float,
+        init: str = "torch",
+    ):
         super().__init__()
-        self.net = make_mlp(obs_dim, hidden, 2 * act_dim, members, seed=seed, stream=STREAM_ACTOR)
+        self.net = make_mlp(obs_dim, hidden, 2 * act_dim, members, seed=seed, stream=STREAM_ACTOR,
+                            init=init, init_w=RLKIT_POLICY_INIT_W)
         self.act_dim = act_dim
         self.max_action = float(max_action)
 

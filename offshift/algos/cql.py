@@ -1,9 +1,38 @@
 """CQL(H) on SAC (Kumar, Zhou, Tucker & Levine 2020), vectorized over a member axis.
 
-Defaults are the authors' released code, aviralkumar2907/CQL ``d4rl/``: the trainer
-``rlkit/torch/sac/cql.py``, the launcher ``examples/cql_mujoco_new.py`` and the MuJoCo
-command in the top-level README (``--policy_lr=1e-4 --lagrange_thresh=-1.0
---min_q_weight=5.0 --min_q_version=3``). One update, in the authors' order:
+Sources, cited ``file:line`` in the Config and the presets:
+
+* ``A-README``: aviralkumar2907/CQL ``README.md``, the original authors' MuJoCo command
+  (lines 41-43: ``--policy_lr=1e-4 --lagrange_thresh=-1.0 --min_q_weight=5.0 --min_q_version=3``);
+* ``A-launch``: aviralkumar2907/CQL ``d4rl/examples/cql_mujoco_new.py``, their launcher;
+* ``A-cql``: aviralkumar2907/CQL ``d4rl/rlkit/torch/sac/cql.py``, their trainer;
+* ``A-nets``, ``A-pol``, ``A-ptu``: aviralkumar2907/CQL ``d4rl/rlkit/torch/networks.py``,
+  ``sac/policies.py``, ``pytorch_util.py`` (network initialisation);
+* ``RS-README``: the reward-shifting authors' release (Sun et al., Exploiting Reward Shifting
+  in Value-Based Deep RL (arXiv 2209.07288; NeurIPS 2022)), holarissun/RewardShifting
+  ``Offline-CQL/README.md`` (line 37: ``--conservative_factor=50.0 --policy_lr=1e-4
+  --lagrange_thresh=5.0 --min_q_weight=5.0 --min_q_version=3``);
+* ``RS-launch``: the release's ``Offline-CQL/examples/cql_mujoco_new.py``.
+
+``Config()`` holds the original authors' settings (A-README's command on A-launch's
+defaults, rlkit's initialisation); the presets say whose settings they are:
+
+* ``paper``: what the reward-shifting authors ran (RS-README:37 on RS-launch): the Lagrange
+  version with threshold 5 (``--lagrange_thresh=5.0`` is >= 0, so RS-launch:149
+  ``with_lagrange=True`` stands; RS-launch:182-183 turn it off only for a negative value),
+  ``min_q_weight`` 5, ``policy_lr`` 1e-4; every other field as A-launch (RS-launch's
+  trainer settings, lines 113-181, are A-launch's). Not modelled: (a) ``--conservative_factor``
+  (RS-launch:170, 181) is handed to ``CQLTrainer``, but the release has no
+  ``rlkit/torch/sac/cql.py`` and the original trainer (A-cql:14-50) takes no such argument
+  (no ``**kwargs``: the released code raises a TypeError as published), so what it does is
+  not in the release -- presumably the shift b, which here is ``--shifts``; (b) RS-launch
+  loads only the first ``replay_buffer_size`` = 100,000 transitions of the dataset
+  (lines 17-23, 81, 117), a property of the data, not of the algorithm.
+* ``cql-authors``: ``Config()``, the original authors' MuJoCo command (Lagrange off, w = 5).
+* ``small``: ``paper`` with every network 64 wide at the paper's depth (3 hidden layers) and
+  the behaviour-cloning warm-up as a fraction of the run's budget (``policy_eval_fraction``).
+
+One update, in the authors' order:
 
 1. alpha:  ``L = -log_alpha * (log pi(a~|s) + target_entropy)`` (automatic entropy tuning).
 2. policy: ``L = alpha*log pi(a~|s) - min(Q1, Q2)(s, a~)``; for the first ``policy_eval_start``
@@ -19,7 +48,10 @@ command in the top-level README (``--policy_lr=1e-4 --lagrange_thresh=-1.0
 
 All losses are evaluated at the parameters the update started from (as in rlkit, where
 every loss is built before any network steps), except that the policy loss uses the alpha
-of step 1, as rlkit does.
+of step 1, as rlkit does. (rlkit calls ``policy_loss.backward()`` after the critics' steps,
+A-cql:288-300; with the torch it was written for the backward read the stepped critic
+weights through shared storage, current torch refuses it. Here every gradient is taken at
+the update's starting parameters.)
 
 Speed without changing the algorithm: the policy is run once per state and its K samples
 are drawn from that one Gaussian (rlkit repeats the state K times through the network);
@@ -46,49 +78,55 @@ import torch
 from offshift.algos import common as C
 from offshift.algos.registry import Spaces
 from offshift.buffer import Batch
-from offshift.nets import VectorizedMLP, soft_update
+from offshift.nets import INIT_SCHEMES, VectorizedMLP, soft_update
 
 
 @dataclass(frozen=True, kw_only=True)
 class Config:
-    """CQL(H) hyper-parameters (defaults: aviralkumar2907/CQL, MuJoCo setting)."""
+    """CQL(H) hyper-parameters; defaults: the original authors (A-README:41-43 on A-launch)."""
 
     actor_hidden: tuple[int, ...] = (256, 256, 256)
-    """Policy hidden sizes (cql_mujoco_new.py: TanhGaussianPolicy hidden_sizes=[M, M, M], M=256)."""
+    """Policy hidden sizes (A-launch:55-59: TanhGaussianPolicy hidden_sizes=[M, M, M]; A-launch:116: M=256)."""
     critic_hidden: tuple[int, ...] = (256, 256, 256)
-    """Each twin critic's hidden sizes (cql_mujoco_new.py: FlattenMlp hidden_sizes=[M, M, M])."""
+    """Each twin critic's hidden sizes (A-launch:35-54: FlattenMlp hidden_sizes=[M, M, M]; A-launch:116: M=256)."""
+    network_init: str = "rlkit"
+    """``rlkit``: A-nets:27-64 with A-ptu:17-26 (hidden W ~ U(+-1/sqrt(out)), b = 0.1; last layer
+    U(+-3e-3)) and A-pol:45-63 (mean and log-std heads U(+-1e-3)); ``torch``: nn.Linear's init."""
     actor_lr: float = 1e-4
-    """Policy Adam lr (README: --policy_lr=1e-4; launcher policy_lr=1E-4)."""
+    """Policy Adam lr (A-README:42 --policy_lr=1e-4; A-launch:134, 166)."""
     critic_lr: float = 3e-4
-    """Critic Adam lr (launcher: qf_lr=3E-4)."""
+    """Critic Adam lr (A-launch:135: qf_lr=3E-4)."""
     alpha_lr: float | None = None
-    """Entropy-temperature Adam lr; None = actor_lr (cql.py: alpha_optimizer lr=policy_lr)."""
+    """Entropy-temperature Adam lr; None = actor_lr (A-cql:67-70: alpha_optimizer lr=policy_lr)."""
     alpha_prime_lr: float | None = None
-    """Lagrange-multiplier Adam lr; None = critic_lr (cql.py: alpha_prime_optimizer lr=qf_lr)."""
+    """Lagrange-multiplier Adam lr; None = critic_lr (A-cql:76-79: alpha_prime_optimizer lr=qf_lr)."""
     batch_size: int = 256
-    """Minibatch size the Trainer samples (launcher: batch_size=256)."""
+    """Minibatch size the Trainer samples (A-launch:129: batch_size=256)."""
     gamma: float = 0.99
-    """Discount (launcher: discount=0.99)."""
+    """Discount (A-launch:132: discount=0.99)."""
     tau: float = 5e-3
-    """Polyak rate of the critic targets (launcher: soft_target_tau=5e-3)."""
+    """Polyak rate of the critic targets (A-launch:133: soft_target_tau=5e-3)."""
     min_q_weight: float = 5.0
-    """Weight w of the CQL regulariser (README MuJoCo: --min_q_weight=5.0 without Lagrange)."""
+    """Weight w of the CQL regulariser (A-README:43 --min_q_weight=5.0; A-launch:165, 175)."""
     num_random: int = 10
-    """Actions per state from each of uniform, pi(.|s), pi(.|s') (launcher: num_random=10)."""
+    """Actions per state from each of uniform, pi(.|s), pi(.|s') (A-launch:153: num_random=10)."""
     temperature: float = 1.0
-    """Logsumexp temperature T (launcher: temp=1.0)."""
+    """Logsumexp temperature T (A-launch:144: temp=1.0)."""
     with_lagrange: bool = False
-    """Lagrange version with threshold (README MuJoCo: --lagrange_thresh=-1.0, i.e. off)."""
+    """Lagrange version (A-README:42 --lagrange_thresh=-1.0, which A-launch:180-181 turns into with_lagrange=False)."""
     lagrange_thresh: float = 5.0
-    """Threshold tau of the Lagrange version (launcher --lagrange_thresh default 5.0); used only with_lagrange."""
+    """Threshold tau of the Lagrange version (A-launch:168: --lagrange_thresh default 5.0); used only with_lagrange."""
     policy_eval_start: int = 40_000
-    """Behaviour-cloning warm-up updates of the policy (launcher --policy_eval_start default 40000)."""
+    """Behaviour-cloning warm-up updates of the policy (A-launch:164, 178: --policy_eval_start default 40000)."""
+    policy_eval_fraction: float | None = None
+    """The warm-up as a fraction of the run's budget: ``offshift train`` sets policy_eval_start =
+    round(fraction * steps); an explicit policy_eval_start (--set) replaces it. None: a fixed count."""
     automatic_entropy_tuning: bool = True
-    """Learn alpha towards target_entropy (launcher: use_automatic_entropy_tuning=True); else alpha = 1."""
+    """Learn alpha towards target_entropy (A-launch:137: use_automatic_entropy_tuning=True); else alpha = 1."""
     target_entropy: float | None = None
-    """None = -action_dim (cql.py: -np.prod(action_space.shape))."""
+    """None = -action_dim (A-cql:62-65: -np.prod(action_space.shape))."""
     deterministic_backup: bool = True
-    """No entropy term in the TD target (launcher --deterministic_backup default True)."""
+    """No entropy term in the TD target (A-launch:163, 174: --deterministic_backup default "True")."""
     compile: bool = False
     """Run the loss helpers through torch.compile (same results as eager to float tolerance)."""
 
@@ -104,6 +142,13 @@ class Config:
         C.check_int("batch_size", self.batch_size, minimum=1)
         C.check_int("num_random", self.num_random, minimum=1)
         C.check_int("policy_eval_start", self.policy_eval_start, minimum=0)
+        if self.policy_eval_fraction is not None and not (
+            isinstance(self.policy_eval_fraction, (int, float)) and not isinstance(self.policy_eval_fraction, bool)
+            and 0.0 <= self.policy_eval_fraction < 1.0
+        ):
+            raise C.ConfigError(f"policy_eval_fraction must be in [0, 1) or None, got {self.policy_eval_fraction!r}")
+        if self.network_init not in INIT_SCHEMES:
+            raise C.ConfigError(f"network_init must be one of {', '.join(INIT_SCHEMES)}, got {self.network_init!r}")
         C.check_unit("gamma", self.gamma)
         C.check_unit("tau", self.tau, closed=True)
         if not math.isfinite(self.lagrange_thresh):
@@ -115,13 +160,40 @@ class Config:
                 raise C.ConfigError(f"{name} must be a bool, got {getattr(self, name)!r}")
 
 
-PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    # Small: 2x64 policy and critics (about 1/25 of the paper's FLOPs per update) and a
-    # 2,000-update BC warm-up (the paper's 40,000 is 8% of a 500k-update run; 2,000 is
-    # 4-10% of the 20k-50k-update runs this preset is for); all else as in the paper.
-    "small": {"actor_hidden": (64, 64), "critic_hidden": (64, 64), "policy_eval_start": 2_000},
+# What the reward-shifting authors ran (RS-README:37 on RS-launch), field by field; every
+# field not named here is A-launch's, which RS-launch keeps (its lines 113-181 differ only
+# by --conservative_factor and replay_buffer_size: see the module docstring).
+PAPER: dict[str, Any] = {
+    "with_lagrange": True,  # RS-README:37 --lagrange_thresh=5.0 >= 0 keeps RS-launch:149 (RS-launch:182-183)
+    "lagrange_thresh": 5.0,  # RS-README:37 --lagrange_thresh=5.0 (RS-launch:168, 180)
+    "min_q_weight": 5.0,  # RS-README:37 --min_q_weight=5.0 (RS-launch:165, 176)
+    "actor_lr": 1e-4,  # RS-README:37 --policy_lr=1e-4 (RS-launch:166, 177)
+    "policy_eval_start": 40_000,  # not in RS-README:37: RS-launch:164 default 40000
+    "deterministic_backup": True,  # not in RS-README:37: RS-launch:163 default "True"
+    "network_init": "rlkit",  # RS-launch:35-59 builds rlkit's FlattenMlp / TanhGaussianPolicy
 }
+
+# The small preset's warm-up: the 40,000 BC updates of the paper are 8% of the 500k gradient
+# steps at which the CQL README reports its results (A-README:46); a run of N updates warms
+# up for 0.08*N. (A-launch:123-125 would train 3000 epochs x 1000 = 3M updates: 1.3%.)
+SMALL_WARMUP_FRACTION = 0.08
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": PAPER,
+    "cql-authors": {},  # Config(): A-README:41-43 on A-launch (Lagrange off, min_q_weight 5)
+    # Small: the paper's configuration with 3x64 policy and critics (the paper's depth, 1/4
+    # of its width: about 1/14 of its FLOPs per update) and the warm-up as a fraction of the budget.
+    "small": {
+        **PAPER,
+        "actor_hidden": (64, 64, 64),
+        "critic_hidden": (64, 64, 64),
+        "policy_eval_fraction": SMALL_WARMUP_FRACTION,
+    },
+}
+
+# Warm-ups counted in updates, each with its budget-fraction field (or None): offshift train
+# resolves the fraction against --steps and refuses a budget that ends inside the warm-up.
+WARMUP_FIELDS: dict[str, str | None] = {"policy_eval_start": "policy_eval_fraction"}
 
 
 # -- pure loss helpers --------------------------------------------------------------------
@@ -230,8 +302,9 @@ class CQL:
         self.max_action = spaces.max_action
         o, a = self.obs_dim, self.act_dim
 
-        self.actor = C.TanhGaussianActor(o, a, cfg.actor_hidden, members, seed=seed, max_action=self.max_action)
-        self.critic = C.make_twin_critic(o + a, cfg.critic_hidden, members, seed=seed)
+        self.actor = C.TanhGaussianActor(o, a, cfg.actor_hidden, members, seed=seed, max_action=self.max_action,
+                                         init=cfg.network_init)
+        self.critic = C.make_twin_critic(o + a, cfg.critic_hidden, members, seed=seed, init=cfg.network_init)
         self.actor.to(device=device, dtype=dtype)
         self.critic.to(device=device, dtype=dtype)
         C.add_init_offsets(self.critic, init_offsets)  # in the agent's dtype: no float32 rounding of -b/(1-gamma)
