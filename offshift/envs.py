@@ -26,8 +26,11 @@ The agent's 7x7 egocentric partial view ``image[7, 7, 3]`` holds per cell
 ``(object index 0..10, colour index 0..5, door state 0..2)``. We divide the three channels
 by their maxima (10, 5, 2), flatten in C order (row, column, channel) to 147 floats in
 [0, 1], and append the absolute heading ``direction`` (0..3) one-hot: a float32 vector of
-151 values. (The authors' release fed the raw flattened ``image`` -- integers up to 10,
-no heading.) The mission string is dropped: it is constant for these tasks.
+151 values (``minigrid_obs="scaled"``). The reward-shifting authors' release fed the raw
+flattened ``image`` -- 147 integers up to 10, no heading (``Exploration-RND/dqn_rnd.py``:
+``obs['image'].flatten()``): ``minigrid_obs="raw"``, :class:`MiniGridRawObservation`, which
+the DQN/RND ``paper`` preset uses. The mission string is dropped: it is constant for these
+tasks.
 """
 
 from __future__ import annotations
@@ -86,6 +89,22 @@ class MiniGridMLPObservation(gym.ObservationWrapper):
         return np.concatenate([image.reshape(-1), heading])  # [151]
 
 
+class MiniGridRawObservation(gym.ObservationWrapper):
+    """MiniGrid dict observation -> the raw flattened ``image`` as float32 ``[7*7*3]`` (the release's input)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        image_space = env.observation_space["image"]
+        dim = int(np.prod(image_space.shape))
+        self.observation_space = gym.spaces.Box(0.0, 255.0, shape=(dim,), dtype=np.float32)
+
+    def observation(self, observation: dict[str, Any]) -> np.ndarray:
+        return np.asarray(observation["image"], dtype=np.float32).reshape(-1)  # [147]
+
+
+MINIGRID_OBS_WRAPPERS = {"scaled": MiniGridMLPObservation, "raw": MiniGridRawObservation}
+
+
 def _import_minigrid(env_id: str) -> None:
     try:
         import minigrid  # noqa: F401  (registers the MiniGrid-* ids with gymnasium)
@@ -137,8 +156,12 @@ def _register_small_four_rooms() -> None:
             gym.register(id=env_id, entry_point=_small_four_rooms, kwargs={"size": size})
 
 
-def make_env(env_id: str, *, env_kwargs: dict[str, Any] | None = None, render_mode: str | None = None) -> gym.Env:
-    """A single (non-vector) env for ``env_id``; MiniGrid ids get the MLP observation encoding.
+def make_env(
+    env_id: str, *, env_kwargs: dict[str, Any] | None = None, render_mode: str | None = None,
+    minigrid_obs: str = "scaled",
+) -> gym.Env:
+    """A single (non-vector) env for ``env_id``; MiniGrid ids get the MLP observation encoding
+    ``minigrid_obs`` (``scaled`` or ``raw``, see the module docstring; ignored for other ids).
 
     ``env_kwargs`` go to ``gymnasium.make`` (e.g. ``{"healthy_reward": 0.0}`` for Humanoid's
     alive-bonus ablation). Raises :class:`ConfigError` with one line for an unknown id or a
@@ -146,6 +169,8 @@ def make_env(env_id: str, *, env_kwargs: dict[str, Any] | None = None, render_mo
     """
     if not isinstance(env_id, str) or not env_id:
         raise ConfigError(f"env id must be a non-empty string, got {env_id!r}")
+    if minigrid_obs not in MINIGRID_OBS_WRAPPERS:
+        raise ConfigError(f"minigrid_obs must be one of {', '.join(MINIGRID_OBS_WRAPPERS)}, got {minigrid_obs!r}")
     minigrid = is_minigrid(env_id)
     if minigrid:
         _import_minigrid(env_id)
@@ -161,7 +186,7 @@ def make_env(env_id: str, *, env_kwargs: dict[str, Any] | None = None, render_mo
     except TypeError as exc:  # an env_kwargs key the env does not take
         raise ConfigError(f"environment '{env_id}' rejected env_kwargs {kwargs}: {_one_line(exc)}") from exc
     if minigrid:
-        env = MiniGridMLPObservation(env)
+        env = MINIGRID_OBS_WRAPPERS[minigrid_obs](env)
     return env
 
 

@@ -13,7 +13,12 @@ updates). It
 * handles terminations and truncations as gymnasium defines them. The env is a single,
   non-vector env (no autoreset), so ``s'`` of an episode's last step is the true final
   observation. Only ``terminated`` is stored as a terminal: a time-limit truncation is an
-  ordinary transition whose TD target bootstraps through ``s'``;
+  ordinary transition whose TD target bootstraps through ``s'``. ``timeouts_as_terminals``
+  stores a truncation as a terminal too -- what code on old gym's single ``done`` did, the
+  reward-shifting authors' release included -- so a reproduction can say which it used;
+* adds the agent's insert-time bonus to every reward column when it has one
+  (``agent.insert_bonus(s, s')``: RND as the release computes it, at insert, unshifted and
+  unscaled, after the ``k*r + b`` relabel);
 * reports each finished episode's raw task return (no shift, no intrinsic bonus) and
   calls ``agent.end_episode(step=t)``, where the agent's switch rule lives.
 
@@ -30,6 +35,7 @@ the Trainer (checkpoints, resume, evaluation of the raw task return, run records
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from dataclasses import dataclass, field
@@ -66,6 +72,8 @@ class Collector:
         gamma: float | None = None,
         mask_prob: float = 0.5,
         env: gym.Env | None = None,
+        timeouts_as_terminals: bool = False,
+        minigrid_obs: str = "scaled",
     ) -> None:
         if random_steps < 0:
             raise ConfigError(f"random_steps must be >= 0, got {random_steps}")
@@ -73,7 +81,8 @@ class Collector:
             raise ConfigError(f"mask_prob must be in (0, 1], got {mask_prob}")
         check_shift_args(0.0, scale, terminal_mode, gamma)
         self.env_id = env_id
-        self.env = env if env is not None else make_env(env_id, env_kwargs=dict(env_kwargs or {}))
+        self.env = env if env is not None else make_env(env_id, env_kwargs=dict(env_kwargs or {}), minigrid_obs=minigrid_obs)
+        self.timeouts_as_terminals = bool(timeouts_as_terminals)
         self.spaces: Spaces = env_spaces(self.env)
         self.seed = int(seed)
         self.random_steps = int(random_steps)
@@ -160,6 +169,7 @@ class Collector:
         self.check_agent(agent, buffer)
         finished: list[EpisodeStats] = []
         shifts = tuple(agent.reward_shifts)
+        insert_bonus = getattr(agent, "insert_bonus", None)
         for _ in range(int(steps)):
             obs = self._obs if self._obs is not None else self._reset()
             if self.steps < self.random_steps:
@@ -175,9 +185,13 @@ class Collector:
             if buffer.masks is not None:
                 mask = (self.rng.random(buffer.masks.shape[1]) < self.mask_prob).astype(np.float32)
             # Only a termination stops bootstrapping; next_obs is the true final observation
-            # (single env, no autoreset), so a truncated transition bootstraps correctly.
-            rewards = self.reward_row(float(reward), bool(terminated), shifts)
-            buffer.add(obs, action, rewards, next_obs, bool(terminated), mask)
+            # (single env, no autoreset), so a truncated transition bootstraps correctly --
+            # unless the run asks for old gym's behaviour (a time limit is a terminal).
+            terminal = bool(terminated) or (bool(truncated) and self.timeouts_as_terminals)
+            rewards = self.reward_row(float(reward), terminal, shifts)
+            if insert_bonus is not None:
+                rewards = rewards + np.float32(insert_bonus(torch.from_numpy(obs), torch.from_numpy(next_obs)))
+            buffer.add(obs, action, rewards, next_obs, terminal, mask)
             self.steps += 1
             self._ep_return += float(reward)
             self._ep_actions.append(action)
@@ -260,6 +274,7 @@ def build(
     buffer_seed: int | None = None,
     env: gym.Env | None = None,
     overrides: Mapping[str, Any] | None = None,
+    timeouts_as_terminals: bool = False,
 ) -> OnlineSetup:
     """Config (name defaults, preset, overrides), env, agent, collector and buffer for a run."""
     module = algorithm_module(algo, kind="online")
@@ -271,6 +286,8 @@ def build(
         env_kwargs=env_kwargs,
         mask_prob=getattr(config, "mask_prob", 0.5),
         env=env,
+        timeouts_as_terminals=timeouts_as_terminals,
+        minigrid_obs=minigrid_obs(config),
     )
     check_algorithm_spaces(algo, collector.spaces, env_id)
     agent = module.make(config, collector.spaces, seed=seed, device=device)
@@ -278,6 +295,11 @@ def build(
     buffer = collector.make_buffer(agent, capacity, device=device, seed=buffer_seed)
     collector.check_agent(agent, buffer)
     return OnlineSetup(algo, env_id, int(seed), config, agent, collector, buffer)
+
+
+def minigrid_obs(config: Any) -> str:
+    """The MiniGrid observation encoding an algorithm config asks for (DQN/RND: ``minigrid_obs``)."""
+    return str(getattr(config, "minigrid_obs", "scaled"))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -304,6 +326,8 @@ class OnlineRunConfig:
     device: str = "cpu"
     buffer_size: int | None = None
     """Replay capacity; None = the algorithm's."""
+    timeouts_as_terminals: bool = False
+    """Store a time-limit truncation as a terminal (old gym's ``done``, the release's behaviour)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.steps, int) or self.steps < 1:
@@ -376,6 +400,7 @@ def train_online(
         buffer_seed=derive_seed(run.seed, BUFFER_SEED_STREAM),
         env=env,
         overrides=run.overrides,
+        timeouts_as_terminals=run.timeouts_as_terminals,
     )
     tcfg = trainer_config(run, setup.config)
     algo_dict = dataclasses.asdict(setup.config)
@@ -389,6 +414,8 @@ def train_online(
         "env_kwargs": dict(run.env_kwargs),
         "buffer_size": run.buffer_size,
     }
+    if run.timeouts_as_terminals:  # only when set: the keys of runs made before the option stay
+        base["timeouts_as_terminals"] = True
     key = config_hash({**base, "device": str(device)})
     resume_key = extendable_key({**base, "device": str(device)})
     record = RunRecord(
@@ -413,13 +440,16 @@ def train_online(
             "env_steps": run.steps,
             "start_steps": int(setup.config.start_steps),
             "train_frequency": int(setup.config.train_frequency),
+            "timeouts_as_terminals": run.timeouts_as_terminals,
         },
     )
+    encoding = minigrid_obs(setup.config)
+    eval_env: Any = run.env_id if encoding == "scaled" else functools.partial(make_env, run.env_id, minigrid_obs=encoding)
     trainer = Trainer(
         setup.agent,
         setup.buffer,
         tcfg,
-        eval_spec=EvalSpec(env=run.env_id, references=reference_scores(run.env_id)),
+        eval_spec=EvalSpec(env=eval_env, references=reference_scores(run.env_id)),
         records=[record],
         out_dir=out_dir,
         checkpoint_key=resume_key,

@@ -35,18 +35,19 @@ def batch(M=1, B=32, seed=0, terminal=0.25):
 
 def test_defaults():
     c = dqn.Config()
-    assert c.hidden == (64, 64) and c.lr == 1e-3  # paper appendix C
-    assert c.rnd_hidden == (512, 512, 512) and c.rnd_out == 512 and c.rnd_lr == 1e-4
+    assert c.hidden == (64,) and c.lr == 1e-3  # release QNet in->64->out; paper appendix C
+    assert c.rnd_hidden == (512, 512) and c.rnd_out == 512 and c.rnd_lr == 1e-4  # release RND.py NN
+    assert (c.rnd_input, c.rnd_bonus_timing, c.rnd_optimizer, c.minigrid_obs) == ("current", "insert", "release", "raw")
     assert make_config("rnd").rnd and not make_config("dqn").rnd
     assert make_config("rnd", shift=-1.5).reward_shifts == (-1.5,)
     a = agent()
-    assert len(a.q.layers) == 3  # 3 fully connected layers
+    assert len(a.q.layers) == 2  # fc1, fc2 of the release's QNet
 
 
 def test_epsilon_schedules():
     c = dqn.Config()
-    assert c.epsilon(0) == pytest.approx(0.9)
-    assert c.epsilon(200) == pytest.approx(0.05 + 0.85 / math.e)
+    assert c.epsilon(0) == pytest.approx(0.05 + 0.85 * math.exp(-1 / 200))  # the release counts the first step as 1
+    assert c.epsilon(199) == pytest.approx(0.05 + 0.85 / math.e)
     assert c.epsilon(10**6) == pytest.approx(0.05)
     cl = make_config("dqn", preset="cleanrl")
     assert cl.epsilon(0) == 1.0 and cl.epsilon(125_000) == pytest.approx(0.525) and cl.epsilon(10**6) == 0.05
@@ -90,7 +91,7 @@ def test_td_target_terminal_and_bootstrap():
 
 
 def test_rnd_bonus_enters_the_target_at_sample_time():
-    a = agent("rnd")
+    a = agent("rnd", rnd_bonus_timing="sample", rnd_input="next", rnd_optimizer="corrected")
     b = batch()
     bonus = a.bonus(b.next_observations)  # the current predictor's error, per row
     assert bonus.shape == (32,) and (bonus >= 0).all() and (bonus <= 1.0).all()
@@ -106,11 +107,23 @@ def test_rnd_bonus_enters_the_target_at_sample_time():
 
 
 def test_rnd_input_current_state():
-    a = agent("rnd", rnd_input="current")
+    a = agent("rnd", rnd_input="current", rnd_bonus_timing="sample")
     b = batch()
     bonus = a.bonus(b.observations)
     m = a.update(b)
     torch.testing.assert_close(m["bonus"], bonus.mean())
+
+
+def test_release_rnd_bonus_is_taken_at_insert_and_not_added_again():
+    a = agent("rnd")  # the release: insert timing, current state
+    b = batch()
+    s, s2 = b.observations[3], b.next_observations[3]
+    torch.testing.assert_close(torch.tensor(a.insert_bonus(s, s2)), a.bonus(s[None])[0])
+    assert agent("dqn").insert_bonus(s, s2) == 0.0
+    assert agent("rnd", rnd_bonus_timing="sample").insert_bonus(s, s2) == 0.0
+    y = a.td_target(b)  # the stored rewards already hold the bonus: the target adds nothing
+    m = a.update(b)
+    torch.testing.assert_close(m["target"], y.mean(-1))
 
 
 def test_rnd_bonus_is_clipped():
@@ -128,15 +141,35 @@ def test_rnd_softmax_option():
     assert a.bonus(batch().next_observations).mean() < b.bonus(batch().next_observations).mean()
 
 
-def test_predictor_gradients_are_cleared_every_step():
-    a = agent("rnd")
+def test_release_predictor_gradients_accumulate():
+    a = agent("rnd")  # rnd_optimizer="release": RND.update never calls zero_grad
+    b0, b1 = batch(seed=0), batch(seed=1)
+    fresh = agent("rnd")
+    g0 = torch.autograd.grad(fresh.rnd_error(b0.observations).sum(), list(fresh.rnd_predictor.parameters()))
+    a.update(b0)
+    state = copy.deepcopy(a.state_dict())
+    fresh.load_state_dict(state)
+    g1 = torch.autograd.grad(fresh.rnd_error(b1.observations).sum(), list(fresh.rnd_predictor.parameters()))
+    a.update(b1)
+    for p, x, y in zip(a.rnd_predictor.parameters(), g0, g1):
+        torch.testing.assert_close(p.grad, x + y)  # the sum of both steps' gradients
+    # the accumulated gradient is part of the checkpoint: a resumed run steps on the same sum
+    c = agent("rnd", seed=9)
+    c.load_state_dict(copy.deepcopy(a.state_dict()))
+    ma, mc = a.update(batch(seed=2)), c.update(batch(seed=2))
+    for k in ma:
+        assert torch.equal(ma[k], mc[k])
+
+
+def test_corrected_predictor_gradients_are_cleared_every_step():
+    a = agent("rnd", rnd_optimizer="corrected", rnd_input="next")
     a.update(batch(seed=0))
     state = copy.deepcopy(a.state_dict())
     a.update(batch(seed=1))
     accumulated = [p.grad.clone() for p in a.rnd_predictor.parameters()]
-    fresh = agent("rnd", seed=5)
+    fresh = agent("rnd", seed=5, rnd_optimizer="corrected", rnd_input="next")
     fresh.load_state_dict(state)
-    err = fresh.rnd_error(batch(seed=1).next_observations).mean()
+    err = fresh.rnd_error(batch(seed=1).next_observations).sum()
     grads = torch.autograd.grad(err, list(fresh.rnd_predictor.parameters()))
     for g_step, g_fresh in zip(accumulated, grads):
         torch.testing.assert_close(g_step, g_fresh)  # only this step's gradient, nothing carried over

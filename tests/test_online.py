@@ -102,6 +102,37 @@ def test_truncation_bootstraps_termination_does_not():
     torch.testing.assert_close(h.agent.td_target(b), b.rewards.T)  # y = r: no bootstrap at a termination
 
 
+def test_timeouts_as_terminals_stores_a_truncation_as_a_terminal(tmp_path):
+    from offshift.envs import make_env
+
+    env = Recorder(make_env("MountainCar-v0", env_kwargs={"max_episode_steps": 5}))
+    s = build("dqn", "MountainCar-v0", buffer_size=100, env=env, overrides=TINY_DQN, timeouts_as_terminals=True)
+    s.collector.collect(s.agent, s.buffer, 12)
+    np.testing.assert_array_equal(s.buffer.terminations[:12].numpy(), [0, 0, 0, 0, 1] * 2 + [0, 0])
+    b = s.buffer.gather(torch.tensor([4]))
+    torch.testing.assert_close(s.agent.td_target(b), b.rewards.T)  # y = r: old gym's done
+    run = OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=20, eval_every=0, checkpoint_every=0,
+                          eval_episodes=1, overrides=TINY_DQN, timeouts_as_terminals=True)
+    rec = train_online(run, tmp_path / "t", progress=False)[0]
+    plain = train_online(OnlineRunConfig(**{**run.__dict__, "timeouts_as_terminals": False}), tmp_path / "p", progress=False)[0]
+    assert rec.extra["timeouts_as_terminals"] is True and plain.extra["timeouts_as_terminals"] is False
+    assert rec.run_key != plain.run_key
+
+
+def test_release_rnd_stores_its_insert_time_bonus_in_every_reward_column():
+    s = build("rnd", "MiniGrid-Empty-Random-6x6-v0", buffer_size=100, overrides={**TINY_DQN, "shift": -1.0})
+    s.collector.env = Recorder(s.collector.env)
+    assert s.collector.env.observation_space.shape == (147,)  # the release's raw image, no heading
+    obs0 = s.collector._reset()
+    assert obs0.max() > 1.0 and np.array_equal(obs0, np.round(obs0))  # raw integers, not scaled
+    s.collector._obs = obs0
+    expected = s.agent.bonus(torch.from_numpy(obs0)[None])[0].item()  # the predictor before any update
+    s.collector.collect(s.agent, s.buffer, 1)
+    raw = s.collector.env.steps[0][0]
+    assert 0.0 < expected <= 1.0
+    assert s.buffer.rewards[0, 0].item() == pytest.approx(raw - 1.0 + expected, abs=1e-6)
+
+
 def test_bootstrap_masks_are_bernoulli_half():
     s = _setup("bootstrapped-td3", "Hopper-v5")
     s.collector.collect(s.agent, s.buffer, 400)

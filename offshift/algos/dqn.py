@@ -1,8 +1,8 @@
 """DQN with an optional reward shift, and DQN + RND (Random Network Distillation).
 
-DQN (Mnih et al., 2015) as the paper runs it (Sun et al., appendix C): a Q-network of
-three fully connected layers with 64 hidden units, ReLU and a linear output, Adam with
-learning rate 1e-3, epsilon-greedy exploration and a target network::
+DQN (Mnih et al., 2015) as the reward-shifting authors ran it (Sun et al., "Exploiting
+Reward Shifting in Value-Based Deep RL", arXiv 2209.07288, NeurIPS 2022, appendix C, and
+their release holarissun/RewardShifting ``Exploration-RND/``)::
 
     y = r_b + gamma * (1 - terminated) * max_a' Q'(s', a'),     L = huber(Q(s, a) - y)
 
@@ -11,42 +11,44 @@ collector (``--shift -0.5`` is the paper's "DQN -0.5"). The member axis holds M 
 (one per shift of a sweep, initialised identically so that the shift is the only
 difference); online collection drives M = 1.
 
-Hyper-parameters the paper does not state come from the authors' release
-(holarissun/RewardShifting, ``Exploration-RND/dqn_rnd.py`` and its README's commands):
-batch 64, one update per env step from the first step, Huber loss (``smooth_l1_loss``),
-target network Polyak-averaged with rate 0.05 after every update, epsilon =
-0.05 + 0.85 exp(-t/200) (t = env steps), gamma 0.98, replay 1e6. The ``cleanrl`` preset
-swaps in CleanRL ``dqn.py``'s classic-control schedule instead (hard target copy every
-500 env steps, linear epsilon 1 -> 0.05, MSE, 10k warm-up; see :data:`PRESETS`).
+The ``paper`` preset is the release (``dqn_rnd.py`` / ``RND.py`` / ``main.py`` and the
+README's commands); every field's docstring cites its line. Where the release differs
+from the paper's text or from the RND authors, the preset follows the release, because it
+produced the paper's numbers:
 
-RND (Burda et al., 2018b) for DQN, paper section 4.3.2 / 5.3: a fixed, randomly
-initialised target network f and a predictor f^ trained to match it; the intrinsic
-bonus of a transition is the predictor's error ``|| f^(s') - f(s') ||^2`` clipped to
-``[0, rnd_bonus_clip]`` (the release clamps the error to [-1, 1]; it is >= 0), added to
-the task reward: ``y = (r + shift) + bonus + gamma ...``. "RND -1.0" / "RND -1.5" are
-``rnd`` with ``shift=-1.0`` / ``-1.5``; vanilla RND is ``shift=0``.
+* Q-network ``in -> 64 -> out`` (``dqn_rnd.py`` ``QNet``: ``fc1``, ``fc2``; the paper's
+  "3-layer ... 64 hidden units" counts input, hidden and output layers), Adam 1e-3, batch
+  64, Huber loss, Polyak target rate 0.05 after every env step, epsilon
+  ``0.05 + 0.85 exp(-t/200)`` with ``t`` counting the step being taken, gamma 0.98.
+* RND nets ``in -> 512 -> 512 -> 512`` (``RND.py`` ``NN``: three ``nn.Linear``, linear
+  output; the paper's softmax is commented out there), Adam 1e-4.
+* The bonus is computed **once, when the transition is inserted**, on the **current**
+  state s, by the predictor as it is before that step's update, clipped to [-1, 1]
+  (``dqn_rnd.py`` ``run_episode``: ``reward_i = rnd.get_reward(state)...clamp(-1.0, 1.0)``)
+  and stored in the reward: ``r + bonus - mn``.
+* The predictor's loss is the squared error **summed** over the batch and the outputs, and
+  its optimizer **never zeroes its gradients** (``RND.update``: ``Ri.sum().backward();
+  optimizer.step()`` with no ``zero_grad``), so the gradient it steps on is the sum of all
+  gradients so far. That keeps the predictor from fitting the target for a long time, and
+  the clipped bonus near +1: the premise of "RND -1.0" (the shift cancels the bonus's +1).
+  ``rnd_optimizer="corrected"`` clears the gradients before every step (everything else
+  unchanged): the named variant that shows what the accumulation does.
+* MiniGrid observations are the raw flattened ``image`` (integers up to 10, no heading):
+  ``minigrid_obs="raw"``; ``"scaled"`` is offshift's encoding (offshift.envs).
 
-Choices, each documented because paper and release disagree or are silent:
+The earlier offshift behaviour stays reachable through fields: ``rnd_bonus_timing="sample"``
+(recompute the bonus for every minibatch row from the current predictor, the usual
+off-policy RND), ``rnd_input="next"`` (Burda et al. score s'), ``rnd_optimizer="corrected"``,
+``minigrid_obs="scaled"``, ``hidden=(64, 64)``.
 
-* Networks: 4 fully connected layers, 512 units, ReLU (paper C: "two 4-layer fully
-  connected neural networks with 512 units"): hidden (512, 512, 512), output 512.
-  The paper adds "a softmax activation for the output layer"; the release has that line
-  commented out (``#y = self.softmax(y)``). With a softmax over 512 outputs both nets emit
-  near-uniform distributions, the squared error is ~1e-6 and the bonus vanishes, so the
-  default follows the release (linear output); ``rnd_softmax=True`` gives the paper's text.
-* Where the bonus enters: at *sample time*, recomputed for every minibatch row from the
-  current predictor (the standard for RND with off-policy replay): the bonus of a state
-  falls as the predictor learns it, so a bonus frozen at insert time (as the release does)
-  would keep paying stale novelty for states visited long ago. The shift itself is still
-  applied once, in the reward columns.
-* Which state: the next state s' (Burda et al.: the novelty of where the action leads);
-  the release scores the current state s (``rnd_input="current"`` reproduces that).
-* Predictor loss: mean over the batch of the per-row squared error (summed over the 512
-  outputs); the release sums over the batch as well, which Adam's scale invariance makes
-  equivalent up to epsilon. No observation or bonus normalisation (the release has none).
-* The predictor's gradients are cleared before every step. The release calls
-  ``backward(); step()`` without ``zero_grad()`` on the RND optimizer, so its gradients
-  accumulate over the whole run; that is not copied.
+Differences from the release that remain, each small: the release samples its minibatch
+without replacement and with fewer than 64 rows while the buffer is small (offshift: 64
+rows with replacement from the first step); the release treats time limits as terminals
+(old gym ``done``; ``--timeouts-as-terminals`` reproduces that, the default bootstraps);
+its FourRooms episodes stop after ``--max_game_len 99`` steps (offshift: MiniGrid's 100).
+Metrics: the release reports training-episode returns; run records carry those
+(``train_episodes``) next to the greedy evaluation, and ``offshift leaderboard --metric``
+chooses.
 """
 
 from __future__ import annotations
@@ -66,59 +68,70 @@ from offshift.nets import VectorizedMLP, expand_members, member_generators, soft
 
 LOSSES = ("huber", "mse")
 EPS_SCHEDULES = ("exponential", "linear")
-RND_INPUTS = ("next", "current")
+RND_INPUTS = ("current", "next")
+RND_BONUS_TIMINGS = ("insert", "sample")
+RND_OPTIMIZERS = ("release", "corrected")
+MINIGRID_OBS = ("raw", "scaled")
 
 
 @dataclass(frozen=True, kw_only=True)
 class Config:
-    """DQN / DQN+RND. Defaults: the paper's appendix C, else the authors' release (module docstring)."""
+    """DQN / DQN+RND. Defaults: the authors' release, Exploration-RND/ (module docstring)."""
 
     rnd: bool = False
     """Add the RND intrinsic bonus to the task reward (algorithm name 'rnd')."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Q-network hidden widths (paper C: 3-layer fully connected, 64 hidden units, ReLU)."""
+    hidden: tuple[int, ...] = (64,)
+    """Q-network hidden widths (dqn_rnd.py QNet: fc1 in->64, fc2 64->out; DQN_RND.__init__: QNet(obs, n, 64))."""
     lr: float = 1e-3
-    """Adam learning rate of the Q-network (paper C: 0.001)."""
+    """Adam learning rate of the Q-network (dqn_rnd.py DQN_RND.__init__: Adam(lr=0.001); paper C: 0.001)."""
     gamma: float = 0.98
-    """Discount (release README commands: --gamma 0.98)."""
+    """Discount (Exploration-RND/README.md commands: --gamma 0.98)."""
     batch_size: int = 64
-    """Minibatch size (release dqn_rnd.py: batch_size = 64)."""
+    """Minibatch size (dqn_rnd.py DQN_RND.__init__: self.batch_size = 64)."""
     buffer_size: int = 1_000_000
-    """Replay capacity (release README commands: --buffer_size 1000000)."""
+    """Replay capacity (Exploration-RND/README.md commands: --buffer_size 1000000)."""
     start_steps: int = 0
-    """Uniform random actions and no updates for this many env steps (release: none)."""
+    """Uniform random actions and no updates for this many env steps (dqn_rnd.py run_episode: update_model() from the first step)."""
     train_frequency: int = 1
-    """Env steps per update (release: one update_model() per env step)."""
+    """Env steps per update (dqn_rnd.py run_episode: one update_model() per env step)."""
     target_tau: float = 0.05
-    """Target Polyak rate per target update (release: 0.05 every step; 1.0 = hard copy)."""
+    """Target Polyak rate per target update (dqn_rnd.py run_episode: target = 0.05*param + 0.95*target every step; 1.0 = hard copy)."""
     target_update_period: int = 1
     """Updates between target updates (release: 1)."""
     loss: str = "huber"
-    """TD loss: huber (release: F.smooth_l1_loss) or mse (CleanRL)."""
+    """TD loss: huber (dqn_rnd.py update_model: F.smooth_l1_loss) or mse (CleanRL)."""
     eps_start: float = 0.9
-    """Initial epsilon (release: epsi_high = 0.9)."""
+    """Initial epsilon (dqn_rnd.py DQN_RND.__init__: epsi_high = 0.9)."""
     eps_end: float = 0.05
-    """Final epsilon (release: epsi_low = 0.05)."""
+    """Final epsilon (dqn_rnd.py DQN_RND.__init__: epsi_low = 0.05)."""
     eps_decay: float = 200.0
-    """Exponential: time constant in env steps (release: decay = 200); linear: steps to reach eps_end."""
+    """Exponential: time constant in env steps (dqn_rnd.py DQN_RND.__init__: decay = 200); linear: steps to reach eps_end."""
     eps_schedule: str = "exponential"
-    """exponential: end + (start-end) exp(-t/decay) (release); linear: CleanRL's linear_schedule."""
+    """exponential: end + (start-end) exp(-t/decay), t = 1 at the first step (dqn_rnd.py run_episode); linear: CleanRL's linear_schedule."""
     shift: float = 0.0
     """Reward shift b of the single member (paper: DQN -0.5, RND -1.0, RND -1.5)."""
     shifts: tuple[float, ...] | None = None
     """A sweep: one member per shift (overrides shift; online collection needs one member)."""
-    rnd_hidden: tuple[int, ...] = (512, 512, 512)
-    """RND target/predictor hidden widths (paper C: 4-layer fully connected, 512 units)."""
+    rnd_hidden: tuple[int, ...] = (512, 512)
+    """RND target/predictor hidden widths (RND.py NN: fc1 in->512, fc2 512->512; dqn_rnd.py: RND(obs, 512, 512))."""
     rnd_out: int = 512
-    """RND output width (release RND.py: NN(obs, 512, 512))."""
+    """RND output width (RND.py NN: fc3 512->512, linear output)."""
     rnd_lr: float = 1e-4
-    """Adam learning rate of the RND predictor (paper C: 0.0001)."""
+    """Adam learning rate of the RND predictor (RND.py RND.__init__: Adam(lr=0.0001); paper C: 0.0001)."""
     rnd_softmax: bool = False
-    """Softmax on both RND outputs (paper C's text; the release comments it out)."""
+    """Softmax on both RND outputs (paper C's text; RND.py NN.forward has it commented out)."""
     rnd_bonus_clip: float = 1.0
-    """Upper clip of the bonus (release: clamp(-1.0, 1.0) of a non-negative error)."""
-    rnd_input: str = "next"
-    """State the bonus scores: next (Burda et al.) or current (the release)."""
+    """Upper clip of the bonus (dqn_rnd.py run_episode: clamp(-1.0, 1.0) of a non-negative error)."""
+    rnd_input: str = "current"
+    """State the bonus scores: current (dqn_rnd.py: get_reward(state) and get_reward(S0)) or next (Burda et al.)."""
+    rnd_bonus_timing: str = "insert"
+    """insert: computed once when the transition is stored, kept in its reward (dqn_rnd.py run_episode);
+    sample: recomputed for every minibatch row from the current predictor."""
+    rnd_optimizer: str = "release"
+    """release: the predictor's gradients are never zeroed, so they accumulate over the run (RND.py RND.update:
+    backward(); step(), no zero_grad); corrected: zeroed before every step."""
+    minigrid_obs: str = "raw"
+    """MiniGrid observation: raw flattened image (dqn_rnd.py: obs['image'].flatten()) or scaled (offshift.envs)."""
 
     def __post_init__(self) -> None:
         for name in ("hidden", "rnd_hidden"):
@@ -144,8 +157,10 @@ class Config:
             raise ConfigError(f"loss must be one of {', '.join(LOSSES)}, got '{self.loss}'")
         if self.eps_schedule not in EPS_SCHEDULES:
             raise ConfigError(f"eps_schedule must be one of {', '.join(EPS_SCHEDULES)}, got '{self.eps_schedule}'")
-        if self.rnd_input not in RND_INPUTS:
-            raise ConfigError(f"rnd_input must be one of {', '.join(RND_INPUTS)}, got '{self.rnd_input}'")
+        for name, choices in (("rnd_input", RND_INPUTS), ("rnd_bonus_timing", RND_BONUS_TIMINGS),
+                              ("rnd_optimizer", RND_OPTIMIZERS), ("minigrid_obs", MINIGRID_OBS)):
+            if getattr(self, name) not in choices:
+                raise ConfigError(f"{name} must be one of {', '.join(choices)}, got '{getattr(self, name)}'")
         if not math.isfinite(self.shift):
             raise ConfigError(f"shift must be finite, got {self.shift}")
         if self.shifts is not None:
@@ -160,9 +175,10 @@ class Config:
         return self.shifts if self.shifts is not None else (float(self.shift),)
 
     def epsilon(self, step: int) -> float:
-        """Exploration rate at global env step ``step``."""
+        """Exploration rate at global env step ``step`` (0 = the run's first step)."""
         if self.eps_schedule == "exponential":
-            return self.eps_end + (self.eps_start - self.eps_end) * math.exp(-float(step) / self.eps_decay)
+            # dqn_rnd.py run_episode increments self.steps before computing eps: t = step + 1
+            return self.eps_end + (self.eps_start - self.eps_end) * math.exp(-float(step + 1) / self.eps_decay)
         frac = float(step) / self.eps_decay
         return self.eps_end if frac >= 1.0 else self.eps_start + frac * (self.eps_end - self.eps_start)
 
@@ -291,6 +307,20 @@ class DQNAgent:
         return batch.next_observations if self.config.rnd_input == "next" else batch.observations
 
     @torch.no_grad()
+    def insert_bonus(self, observation: torch.Tensor, next_observation: torch.Tensor) -> float:
+        """The bonus stored with a transition at insert (``rnd_bonus_timing="insert"``), else 0.
+
+        dqn_rnd.py run_episode: ``rnd.get_reward(state).clamp(-1.0, 1.0)`` on the current
+        state, by the predictor as it is before this step's update.
+        """
+        if not (self.config.rnd and self.config.rnd_bonus_timing == "insert"):
+            return 0.0
+        state = next_observation if self.config.rnd_input == "next" else observation
+        assert self.rnd_predictor is not None
+        like = self.rnd_predictor.layers[0].weight
+        return float(self.bonus(state.reshape(1, -1).to(like.device, like.dtype))[0])
+
+    @torch.no_grad()
     def td_target(self, batch: Batch, bonus: torch.Tensor | None = None) -> torch.Tensor:
         """``y[m, i] = r_m[i] (+ bonus[i]) + gamma (1 - d[i]) max_a Q'_m(s'_i, a)`` -> ``[M, B]``."""
         q_next = self.q_target(expand_members(batch.next_observations, self.members)).max(-1).values  # [M, B]
@@ -307,8 +337,11 @@ class DQNAgent:
         bonus = rnd_loss = None
         if cfg.rnd:
             err = self.rnd_error(self._rnd_states(batch))  # [B], before this step's predictor update
-            bonus = err.detach().clamp(0.0, cfg.rnd_bonus_clip)
-            rnd_loss = err.mean()
+            batch_bonus = err.detach().clamp(0.0, cfg.rnd_bonus_clip)
+            metrics["bonus"] = batch_bonus.mean()  # what the predictor would pay these rows now
+            if cfg.rnd_bonus_timing == "sample":
+                bonus = batch_bonus  # else the bonus is already in the stored rewards
+            rnd_loss = err.sum()  # RND.py get_reward: pow(2).sum() over rows and outputs
 
         y = self.td_target(batch, bonus)  # [M, B]
         actions = batch.actions.long().reshape(1, -1, 1).expand(M, -1, 1)  # [M, B, 1]
@@ -323,11 +356,12 @@ class DQNAgent:
         self.opt.step()
 
         if rnd_loss is not None:
-            self.rnd_opt.zero_grad(set_to_none=True)  # cleared every step (the release accumulates)
+            if cfg.rnd_optimizer == "corrected":
+                self.rnd_opt.zero_grad(set_to_none=True)
+            # release: no zero_grad, so .grad holds the sum of every step's gradient (RND.py RND.update)
             rnd_loss.backward()
             self.rnd_opt.step()
-            metrics["rnd_loss"] = rnd_loss.detach()
-            metrics["bonus"] = bonus.mean()  # type: ignore[union-attr]
+            metrics["rnd_loss"] = rnd_loss.detach() / batch.observations.shape[0]  # per row
 
         self.updates += 1
         if self.updates % cfg.target_update_period == 0:
@@ -371,6 +405,8 @@ class DQNAgent:
                 rnd_target=self.rnd_target.state_dict(),
                 rnd_predictor=self.rnd_predictor.state_dict(),
                 rnd_opt=self.rnd_opt.state_dict(),
+                # the accumulated gradients are part of the release optimizer's state
+                rnd_grads=[None if p.grad is None else p.grad.detach().clone() for p in self.rnd_predictor.parameters()],
             )
         return state
 
@@ -386,3 +422,5 @@ class DQNAgent:
             self.rnd_target.load_state_dict(state["rnd_target"])
             self.rnd_predictor.load_state_dict(state["rnd_predictor"])
             self.rnd_opt.load_state_dict(state["rnd_opt"])
+            for p, g in zip(self.rnd_predictor.parameters(), state.get("rnd_grads") or []):
+                p.grad = None if g is None else g.to(p.device, p.dtype).clone()

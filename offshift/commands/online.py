@@ -43,6 +43,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override an algorithm Config field (repeatable)")
     p.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE", help="training-env keyword (repeatable), e.g. healthy_reward=0")
     p.add_argument("--buffer-size", type=int, default=None, help="replay capacity (default: the algorithm's)")
+    p.add_argument("--timeouts-as-terminals", action="store_true",
+                   help="store a time-limit truncation as a terminal (old gym's done, as the authors' release did); "
+                        "default: truncations bootstrap")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--eval-every", type=int, default=5000, help="env steps between evaluations (0 = only at the end)")
     p.add_argument("--eval-episodes", type=int, default=10)
@@ -115,6 +118,7 @@ def build_run(args: argparse.Namespace) -> Any:
         keep_checkpoints=args.keep_checkpoints,
         device=args.device,
         buffer_size=args.buffer_size,
+        timeouts_as_terminals=args.timeouts_as_terminals,
     )
 
 
