@@ -44,6 +44,7 @@ CONFIG = dict(actor_hidden=(12, 10), critic_hidden=(16, 12), vae_hidden=(14, 14)
               phi=0.2)
 SHIFTS = (0.0, -1.0)  # reward column m = r + SHIFTS[m]
 INIT_OFFSETS = (0.5, -2.0)
+DECODER_GAIN = 20.0
 
 
 # -- the reference: sfujim/BCQ continuous_BCQ/BCQ.py ---------------------------------------
@@ -204,8 +205,12 @@ class Reference:
 def make_agent(seed=3):
     agent = bcq.make(bcq.Config(**CONFIG), SPACES, members=M, seed=seed, dtype=torch.float64,
                      init_offsets=torch.tensor(INIT_OFFSETS, dtype=torch.float64))
-    with torch.no_grad():  # push one encoder log-std below the clamp, so the clamp is exercised
+    with torch.no_grad():
+        # push one encoder log-std below its clamp, and scale the decoder's output layer so
+        # that decoded actions come near the bounds and the perturbation's clip is exercised
         agent.encoder.layers[-1].bias[0, 0, agent.latent_dim] -= 6.0
+        agent.decoder.layers[-1].weight.mul_(DECODER_GAIN)
+        agent.decoder.layers[-1].bias.mul_(DECODER_GAIN)
     return agent
 
 

@@ -42,6 +42,7 @@ from offshift.buffer import Batch
 from reference_common import Pairs, clone_generator, linear_from, minibatches
 
 OBS, ACT, MAX_ACTION, B, SEED = 3, 2, 1.5, 16, 5  # seed 5: every multi-critic variant's driver is not pair 0
+ACTOR_GAIN = 8.0
 SPACES = Spaces(obs_shape=(OBS,), discrete=False, action_dim=ACT, action_low=(-MAX_ACTION,) * ACT,
                 action_high=(MAX_ACTION,) * ACT)
 # Non-default values so each shows: policy_noise and noise_clip (the clip is active for
@@ -231,7 +232,14 @@ class BootstrappedTD3:
 
 # -- fixtures -----------------------------------------------------------------------------
 def make_agent(fields, **extra):
-    return td3.make(td3.Config(**CONFIG, **fields, **extra), SPACES, seed=SEED)
+    """The agent, its actors' output layers scaled up so that ``pi'(s') + noise`` often leaves
+    the action bounds (the clip of the target action is then exercised)."""
+    agent = td3.make(td3.Config(**CONFIG, **fields, **extra), SPACES, seed=SEED)
+    with torch.no_grad():
+        for actor in (agent.actor, agent.actor_target):
+            actor.layers[-1].weight.mul_(ACTOR_GAIN)
+            actor.layers[-1].bias.mul_(ACTOR_GAIN)
+    return agent
 
 
 def reference_kwargs():
