@@ -285,11 +285,21 @@ def config_hash(config: Mapping[str, Any]) -> str:
 # -- provenance -------------------------------------------------------------------------
 @functools.lru_cache(maxsize=1)
 def code_version() -> CodeVersion:
-    """offshift's version and, inside a git checkout, its commit and whether the tree is dirty."""
+    """offshift's version and, inside a git checkout, its commit and whether the tree is dirty.
+
+    An installed wheel is not a checkout: there ``commit`` and ``dirty`` are None and the
+    version alone names the code, even when the virtualenv sits inside another repository
+    (whose commit would say nothing about offshift's code).
+    """
     root = Path(__file__).resolve().parent.parent
     commit: str | None = None
     dirty: bool | None = None
     try:
+        top = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--show-toplevel"], capture_output=True, text=True, timeout=10, check=True
+        )
+        if Path(top.stdout.strip()).resolve() != root:
+            return CodeVersion(version=__version__, commit=None, dirty=None)
         out = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
         )

@@ -77,11 +77,14 @@ _DTYPES = ("float32", "float64")
 
 
 def datasets_dir() -> Path:
-    """The cards folder: ``$OFFSHIFT_DATASETS_DIR`` or ``datasets/`` at the repository root."""
+    """The cards folder: ``$OFFSHIFT_DATASETS_DIR``, else the shipped ``datasets/`` (the
+    installed package's copy, or the checkout's: :func:`offshift._resources.shipped_datasets_dir`)."""
+    from offshift._resources import shipped_datasets_dir
+
     env = os.environ.get("OFFSHIFT_DATASETS_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2] / "datasets"
+    return shipped_datasets_dir()
 
 
 def _where(path: Path | None, name: str) -> str:
