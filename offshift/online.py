@@ -51,7 +51,7 @@ from offshift.buffer import Buffer
 from offshift.envs import check_algorithm_spaces, env_spaces, make_env
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.relabel import check_shift_args, shifted_rewards
-from offshift.train import EpisodeStats, TrainerConfig
+from offshift.train import EpisodeStats, TrainerConfig, check_warmup
 
 _RESET_STREAM = 1
 _ACTION_STREAM = 2
@@ -348,6 +348,8 @@ def trainer_config(run: OnlineRunConfig, algo_config: Any) -> TrainerConfig:
     f = int(algo_config.train_frequency)
     if run.steps % f:
         raise ConfigError(f"steps ({run.steps}) must be a multiple of the algorithm's train_frequency ({f})")
+    # TD3's start_timesteps / DQN's learning_starts: a budget inside it trains nothing
+    check_warmup(f"{run.algo}.start_steps", int(algo_config.start_steps), run.steps, unit="env steps")
 
     def to_trainer(n: int) -> int:
         return 0 if n == 0 else max(1, n // f)

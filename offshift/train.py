@@ -32,6 +32,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import json
 import math
 import os
 import re
@@ -46,7 +47,7 @@ import numpy as np
 import torch
 
 from offshift.algos.base import Agent
-from offshift.atomic import atomic_path
+from offshift.atomic import OutputError, atomic_path, check_writable, unwritable
 from offshift.buffer import Buffer
 from offshift.errors import CheckpointError, ConfigError, OffshiftError, TrainingError
 from offshift.evaluate import EvalResult, EvalSpec, agent_act_fn
@@ -250,20 +251,50 @@ def extendable_key(config: Mapping[str, Any]) -> str:
     return config_hash({**config, "trainer": trainer})
 
 
+class DamagedCheckpoint(CheckpointError):
+    """A checkpoint file that cannot be read back (truncated, overwritten, not a checkpoint)."""
+
+
 def load_checkpoint(path: Path, *, key: str, device: torch.device) -> dict[str, Any]:
-    """Load with ``weights_only=True``; refuse a checkpoint written under another config."""
+    """Load with ``weights_only=True``; refuse a checkpoint written under another config.
+
+    A file that holds Python objects other than tensors and plain containers is refused,
+    never unpickled; a file that cannot be read back raises :class:`DamagedCheckpoint`.
+    """
+    import pickle
+
     try:
         state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - unpickling errors have many types
-        raise CheckpointError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {exc})") from None
+    except pickle.UnpicklingError as exc:
+        unsafe = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        if unsafe:  # torch's message advises weights_only=False: arbitrary code execution; not ours to give
+            raise CheckpointError(
+                f"{path}: refused: the file holds a Python object ({unsafe.group(1)}), not only tensors and plain "
+                "containers; offshift never unpickles a checkpoint, and its own checkpoints never need it"
+            ) from None
+        raise DamagedCheckpoint(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {_last_line(exc)})") from None
+    except Exception as exc:  # noqa: BLE001 - a truncated zip, EOF, a bad magic number: many types
+        raise DamagedCheckpoint(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {_first_line(exc)})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not an offshift checkpoint (format {CHECKPOINT_FORMAT})")
+        raise DamagedCheckpoint(f"{path}: not an offshift checkpoint (format {CHECKPOINT_FORMAT})")
     if state.get("key") != key:
         raise CheckpointError(
             f"{path}: checkpoint belongs to another configuration (config hash {state.get('key')}, "
             f"this run is {key}); use another --out or the original settings"
         )
     return state
+
+
+def _first_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split("\n")[0].split())
+    return text[:200] or type(exc).__name__
+
+
+def _last_line(exc: BaseException) -> str:
+    """torch's weights-only errors put advice first and the reason last."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    reason = next((ln for ln in reversed(lines) if "error" in ln.lower() or "unsupported" in ln.lower()), "")
+    return (reason or (lines[0] if lines else type(exc).__name__))[:200]
 
 
 def nonfinite_tensors(state: Any, prefix: str = "") -> list[str]:
@@ -382,6 +413,7 @@ class Trainer:
     def run(self, *, resume: bool = False) -> list[RunRecord]:
         """Train to ``config.steps`` (from the latest checkpoint with ``resume``); return the records."""
         cfg = self.config
+        check_writable(self.out_dir, "run folder (--out)")  # read-only or full: one line before any file
         existing = list_checkpoints(self.out_dir)
         if existing and not resume:
             raise ConfigError(
@@ -389,7 +421,7 @@ class Trainer:
                 "pass --resume to continue it or choose another --out"
             )
         if resume and existing:
-            self._restore(existing[-1][1])
+            self._restore_latest(existing)
         t_session = time.perf_counter()
         wall_at_start = self.wall_time
         keep = self.step if resume else None  # a fresh run starts its logs afresh
@@ -463,9 +495,27 @@ class Trainer:
         except BaseException as exc:
             self.wall_time = wall_at_start + time.perf_counter() - t_session
             pbar.close()
-            self._write_records("failed", f"{type(exc).__name__}: {exc}")
-            self._close_logs()
-            raise
+            full = unwritable(exc)
+            if full is None:
+                self._write_records("failed", f"{type(exc).__name__}: {exc}")
+                self._close_logs()
+                raise
+            # The folder cannot take output (full, read-only): the run did not fail, its disk did. The
+            # last checkpoint and records stay as they were; --resume continues once there is room.
+            try:
+                self._close_logs()
+            except OSError:
+                pass
+            for log in ("log.csv", "eval.csv", "episodes.csv"):
+                p = self.out_dir / log
+                if p.is_file() and p.stat().st_size == 0:
+                    p.unlink(missing_ok=True)
+            last = self.last_checkpoint_step
+            raise OutputError(
+                f"{full.filename or self.out_dir}: cannot write ({full.strerror or full}) at step {self.step}; "
+                + (f"the checkpoint of step {last} is kept: " if last is not None else "")
+                + "free space (or make the folder writable) and rerun with --resume"
+            ) from exc
         pbar.close()
         self.wall_time = wall_at_start + time.perf_counter() - t_session
         records = self._write_records(status, error)
@@ -626,6 +676,29 @@ class Trainer:
         for _, old in list_checkpoints(self.out_dir)[: -self.config.keep_checkpoints]:
             old.unlink(missing_ok=True)
         return path
+
+    def _restore_latest(self, existing: Sequence[tuple[int, Path]]) -> None:
+        """Restore the newest checkpoint that reads back; a damaged newer one is set aside (renamed
+        ``*.damaged``) and the fallback is said on stderr, so that nothing is lost silently."""
+        import sys
+
+        damaged: list[str] = []
+        for _, path in reversed(existing):
+            try:
+                self._restore(path)
+            except DamagedCheckpoint as exc:
+                damaged.append(str(exc))
+                path.replace(path.with_name(path.name + ".damaged"))
+                continue
+            for message in damaged:
+                print(f"offshift: {message}; set aside as *.damaged", file=sys.stderr)
+            if damaged:
+                print(f"offshift: resuming from the previous checkpoint, {path} (step {self.step})", file=sys.stderr)
+            return
+        raise CheckpointError(
+            f"{checkpoint_dir(self.out_dir)}: no checkpoint reads back ({'; '.join(damaged)}); "
+            "they are kept as *.damaged: choose another --out to start afresh"
+        )
 
     def _restore(self, path: Path) -> None:
         state = load_checkpoint(path, key=self.key, device=self.device)
@@ -820,13 +893,14 @@ def build_algo_config(
     return config, float(discount)
 
 
-def check_warmup(what: str, warmup: int, budget: int) -> None:
+def check_warmup(what: str, warmup: int, budget: int, *, unit: str = "updates") -> None:
     """Refuse a run whose budget of ``budget`` updates ends inside (or at the end of) a warm-up
     of ``warmup`` updates: nothing after the warm-up would be trained, so every shift of a sweep
-    would give the same result. ``what`` names the field, e.g. ``cql.policy_eval_start``."""
+    would give the same result. ``what`` names the field, e.g. ``cql.policy_eval_start``;
+    ``unit`` what both count (online runs: ``env steps``)."""
     if warmup > 0 and budget <= warmup:
         raise ConfigError(
-            f"{what}={warmup:,}: the run's budget of {budget:,} updates (--steps) ends inside this warm-up, "
+            f"{what}={warmup:,}: the run's budget of {budget:,} {unit} (--steps) ends inside this warm-up, "
             f"so nothing after it is trained; raise --steps above {warmup:,} or shorten the warm-up "
             f"(--set {what.rsplit('.', 1)[-1]}=N)"
         )
@@ -894,6 +968,12 @@ def train_offline(
 
     shifting = run.scale != 1.0 or any(b != 0.0 for b in run.shifts)
     check_reshift(data.meta, shifting=shifting, allow=allow_reshift, where=where)
+    if len(data) == 0:
+        from offshift.errors import DatasetError
+
+        raise DatasetError(f"{where}: dataset has no transitions; nothing to train on")
+    if len(set(run.shifts)) != len(run.shifts):
+        raise ConfigError(f"shifts {list(run.shifts)} name one shift twice; each shift trains once (one run key per shift)")
     env_id = run.env_id or data.meta.env_id
     if not env_id:
         raise ConfigError(f"{where}: dataset names no environment; pass --env")
@@ -907,13 +987,29 @@ def train_offline(
         check_warmup(f"{run.algo}.{name}", getattr(algo_config, name), run.trainer.steps)
 
     M = len(run.shifts)
+    # One batch size, in one place: the algorithm's Config (what the record's algo_config says).
+    trainer_cfg = run.trainer
+    algo_batch = getattr(algo_config, "batch_size", None)
+    if isinstance(algo_batch, int) and algo_batch != trainer_cfg.batch_size:
+        if trainer_cfg.batch_size != TrainerConfig.__dataclass_fields__["batch_size"].default:
+            raise ConfigError(
+                f"trainer batch_size {trainer_cfg.batch_size} disagrees with {run.algo} batch_size {algo_batch}; "
+                "set it once, in the algorithm's overrides"
+            )
+        trainer_cfg = dataclasses.replace(trainer_cfg, batch_size=algo_batch)
+    from offshift.buffer import batch_memory_estimate, check_memory, memory_estimate
+
+    obs_shape, act_shape = tuple(data.observations.shape[1:]), tuple(data.actions.shape[1:])
+    check_memory(memory_estimate(len(data), obs_shape, act_shape, num_rewards=M), f"{where}: the buffer ({len(data):,} rows)",
+                 device=device)
+    check_memory(batch_memory_estimate(trainer_cfg.batch_size, obs_shape, act_shape, members=M),
+                 f"batch_size {trainer_cfg.batch_size:,}", device=device)
     if run.shift_via == "relabel":
         rewards = reward_columns(data, run.shifts, scale=run.scale, terminal_mode=run.terminal_mode, gamma=gamma)
         init_offsets = None
     else:  # absorbing mode: training on k·r+b from β ≡ training on k·r from β − b/(1−γ)
         rewards = reward_columns(data, [0.0] * M, scale=run.scale, terminal_mode=run.terminal_mode, gamma=gamma)
         init_offsets = torch.tensor([-b / (1.0 - gamma) for b in run.shifts], dtype=torch.float64)
-    trainer_cfg = run.trainer
     buffer = Buffer.from_transitions(
         data, rewards, device=device, seed=derive_seed(trainer_cfg.seed, BUFFER_SEED_STREAM)
     )
@@ -988,6 +1084,49 @@ def train_offline(
     return trainer.run(resume=resume)
 
 
+def check_overrides(module: Any, overrides: Mapping[str, Any], flag: str = "--set") -> None:
+    """Each override has the type its ``module.Config`` field declares, and numbers are finite.
+
+    ``--set actor_lr=abc`` (a string) or ``=nan`` would otherwise reach torch as a learning rate;
+    raise :class:`ConfigError` naming the field, the value and the expected type. Unknown
+    fields are left to :func:`build_algo_config`.
+    """
+    name = getattr(module, "__name__", "algorithm").rsplit(".", 1)[-1]
+    types = {f.name: str(f.type) for f in dataclasses.fields(module.Config)}
+    for key, value in overrides.items():
+        declared = types.get(key)
+        if declared is None:
+            continue
+        optional = "None" in declared
+        base = declared.replace("| None", "").replace("None |", "").strip()
+        if value is None:
+            if optional:
+                continue
+            ok = False
+        elif base == "bool":
+            ok = isinstance(value, bool)
+        elif base == "int":
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif base == "float":
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        elif base == "str":
+            ok = isinstance(value, str)
+        elif base.startswith("tuple[int"):
+            ok = isinstance(value, (tuple, list)) and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        else:
+            continue
+        if not ok:
+            want = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string"}.get(
+                base, "a list of integers" if base.startswith("tuple") else base)
+            raise ConfigError(f"{flag + ' ' if flag else ''}{key}={_shown(value)}: {name}.{key} must be {want}" + (" or null" if optional else ""))
+
+
+def _shown(value: Any) -> str:
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    return json.dumps(value) if isinstance(value, (str, list, tuple, bool)) or value is None else str(value)
+
+
 def parse_shifts(text: str) -> tuple[float, ...]:
     """``"0,1,8,-8"`` -> ``(0.0, 1.0, 8.0, -8.0)``; :class:`ConfigError` naming the bad item."""
     items = [s.strip() for s in text.split(",")]
@@ -999,6 +1138,10 @@ def parse_shifts(text: str) -> tuple[float, ...]:
             raise ConfigError(f"--shifts: '{s}' is not a number (expected a comma-separated list like 0,1,8,-8)") from None
         if not math.isfinite(v):
             raise ConfigError(f"--shifts: '{s}' is not a finite number")
+        if v in out:  # -0 == 0: one shift, one run key
+            same = items[out.index(v)]
+            twice = f"'{s}' appears twice" if same == s else f"'{same}' and '{s}' are the same shift"
+            raise ConfigError(f"--shifts: {twice}; each shift trains once")
         out.append(v)
     return tuple(out)
 

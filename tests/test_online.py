@@ -352,8 +352,8 @@ def test_trainer_schedule_follows_the_algorithm():
     from offshift.algos.registry import make_config
     from offshift.online import trainer_config
 
-    td = trainer_config(OnlineRunConfig(algo="td3", env_id="Hopper-v5", steps=1000), make_config("td3"))
-    assert (td.steps, td.env_steps_per_step, td.update_after, td.batch_size) == (1000, 1, 25_000, 256)
+    td = trainer_config(OnlineRunConfig(algo="td3", env_id="Hopper-v5", steps=30_000), make_config("td3"))
+    assert (td.steps, td.env_steps_per_step, td.update_after, td.batch_size) == (30_000, 1, 25_000, 256)
     cl = make_config("dqn", preset="cleanrl")  # one update per 10 env steps, learning starts at 10k
     t = trainer_config(OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=50_000, eval_every=5000), cl)
     assert (t.steps, t.env_steps_per_step, t.update_after, t.batch_size, t.eval_every) == (5000, 10, 1000, 128, 500)
@@ -381,3 +381,9 @@ def test_buffer_checkpoint_holds_only_the_filled_rows():
     for name in ("observations", "actions", "rewards", "next_observations", "terminations", "masks"):
         assert torch.equal(getattr(other, name)[:10], getattr(buf, name)[:10])
     assert torch.equal(other.sample(4).observations, buf.sample(4).observations)  # generator state restored
+
+
+def test_a_budget_that_ends_inside_the_random_warm_up_is_refused(capsys):
+    # TD3's paper preset acts at random for its first 25,000 steps (sfujim/TD3 start_timesteps)
+    code, _, err = run_cli(["online", "--algo", "td3", "--env", "Hopper-v5", "--steps", "20000", "--out", "/nonexistent/x"], capsys)
+    assert code == 2 and "td3.start_steps=25,000" in err and "20,000 env steps" in err and len(err.strip().splitlines()) == 1
