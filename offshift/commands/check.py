@@ -1,4 +1,4 @@
-"""``offshift check RESULTS --against DIR``: fail (exit 1) when a row's score regressed."""
+"""``offshift check RESULTS --against DIR``: fail (exit 1) on a regression or on nothing to compare."""
 
 from __future__ import annotations
 
@@ -9,27 +9,36 @@ import sys
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "check",
-        help="regression test: compare run records against a committed leaderboard's intervals",
-        description="Aggregate RESULTS like `offshift leaderboard` and compare each row's mean with the "
-        "reference row's 95%% interval. Exit 1 naming every regressed row (mean below the interval), "
-        "0 otherwise.",
+        help="regression test: compare run records against a committed leaderboard",
+        description="Aggregate RESULTS like `offshift leaderboard`, scoring runs with the reference leaderboard's "
+        "metric (eval or train), and compare each row's mean with the reference row's 95%% interval. Exit 1 when "
+        "a row regressed (mean below the interval), when a reference row has no runs (unless --allow-missing), "
+        "when RESULTS holds no run record, only failed runs, or no row in common with the reference; with "
+        "--exact, also when any seed's score differs from the reference's; 0 otherwise.",
     )
     p.add_argument("results", nargs="+", help="run record files or folders")
     p.add_argument("--against", required=True, help="reference leaderboard folder (or its leaderboard.csv)")
+    p.add_argument("--exact", action="store_true",
+                   help="also fail when a seed's score is not exactly the reference's (a deterministic CPU reference)")
     p.add_argument("--two-sided", action="store_true", help="also fail when a mean lies above the interval")
-    p.add_argument("--require-all", action="store_true", help="also fail when a reference row has no runs")
+    p.add_argument("--allow-missing", action="store_true", help="pass although some reference rows have no runs")
+    p.add_argument("--require-all", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from offshift.leaderboard import check
-    from offshift.records import load_records
+    from offshift.leaderboard import check, load_with_sources
 
-    results = check(load_records(args.results), args.against)
-    failing = {"regressed"} | ({"improved"} if args.two_sided else set()) | ({"missing"} if args.require_all else set())
-    bad = [r for r in results if r.status in failing]
-    for r in results:
+    records, sources = load_with_sources(args.results)
+    report = check(records, args.against, exact=args.exact, sources=sources)
+    failing = {"regressed", "differs"} | ({"improved"} if args.two_sided else set()) | (
+        set() if args.allow_missing else {"missing"})
+    bad = [r for r in report.results if r.status in failing]
+    for r in report.results:
         print(r.line(), file=sys.stderr if r in bad else sys.stdout)
-    counts = {s: sum(r.status == s for r in results) for s in ("ok", "regressed", "improved", "missing", "new")}
-    print(", ".join(f"{n} {s}" for s, n in counts.items()))
-    return 1 if bad else 0
+    for problem in report.problems:
+        print(f"FAILED    {problem}", file=sys.stderr)
+    counts = {s: sum(r.status == s for r in report.results)
+              for s in ("ok", "regressed", "improved", "differs", "missing", "new")}
+    print(", ".join(f"{n} {s}" for s, n in counts.items()) + f" (metric: {report.metric})")
+    return 1 if bad or report.problems else 0

@@ -8,18 +8,25 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "leaderboard",
-        help="aggregate run records into Markdown/CSV tables with bootstrap intervals and PNG plots",
+        help="aggregate run records into Markdown/CSV tables with paired verdicts, aggregates and PNG plots",
         description="Read run records (JSON files, searched recursively under each RESULTS folder) and write "
-        "leaderboard.md, leaderboard.csv, intervals.png and curves.png under --out.",
+        "leaderboard.md, leaderboard.csv, aggregates.csv, intervals.png, aggregates.png, profiles.png and "
+        "curves.png under --out. Verdicts: exact sign-flip test of per-seed differences against the baseline, "
+        "Holm-adjusted over the leaderboard's cells, from 5 seed pairs.",
     )
     p.add_argument("results", nargs="+", help="run record files or folders holding them")
     p.add_argument("--out", required=True, help="output folder, e.g. leaderboards/NAME/")
     p.add_argument("--title", default=None, help="heading of the Markdown table (default: the folder name)")
     p.add_argument("--summary", default=None, help="a paragraph placed under the header (e.g. the verdict)")
-    p.add_argument("--reps", type=int, default=10_000, help="bootstrap replicates (default 10000)")
+    p.add_argument("--reps", type=int, default=10_000, help="bootstrap replicates of the aggregates (default 10000)")
     p.add_argument("--baseline", metavar="ALGO", default=None,
-                   help="compare algorithms: P(>base) of every row against ALGO at b = 0 on the same task "
+                   help="compare algorithms: every row against ALGO at b = 0 on the same task "
                         "(e.g. td3 for the online continuous comparison); default: each shift against b = 0")
+    p.add_argument("--metric", choices=("eval", "train"), default="eval",
+                   help="how a run is scored: eval (default) = its final greedy evaluation (normalized where the run "
+                        "has reference scores); train = the mean raw return of its training episodes that ended in "
+                        "the last 10%% of the run's environment steps (online runs; the reward-shifting authors' "
+                        "discrete metric)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=run)
 
@@ -27,10 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from offshift.leaderboard import write_leaderboard
-    from offshift.records import load_records
+    from offshift.leaderboard import load_with_sources, write_leaderboard
 
-    records = load_records(args.results)
+    records, sources = load_with_sources(args.results)
     out = Path(args.out)
     rows = write_leaderboard(
         records,
@@ -41,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
         reps=args.reps,
         plots=not args.no_plots,
         baseline=args.baseline,
+        metric=args.metric,
+        sources=sources,
     )
     print(f"wrote {out / 'leaderboard.md'} and {out / 'leaderboard.csv'}: {len(rows)} rows from {len(records)} records")
     return 0
