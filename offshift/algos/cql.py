@@ -21,13 +21,15 @@ defaults, rlkit's initialisation); the presets say whose settings they are:
   version with threshold 5 (``--lagrange_thresh=5.0`` is >= 0, so RS-launch:149
   ``with_lagrange=True`` stands; RS-launch:182-183 turn it off only for a negative value),
   ``min_q_weight`` 5, ``policy_lr`` 1e-4; every other field as A-launch (RS-launch's
-  trainer settings, lines 113-181, are A-launch's). Not modelled: (a) ``--conservative_factor``
-  (RS-launch:170, 181) is handed to ``CQLTrainer``, but the release has no
-  ``rlkit/torch/sac/cql.py`` and the original trainer (A-cql:14-50) takes no such argument
-  (no ``**kwargs``: the released code raises a TypeError as published), so what it does is
-  not in the release -- presumably the shift b, which here is ``--shifts``; (b) RS-launch
-  loads only the first ``replay_buffer_size`` = 100,000 transitions of the dataset
-  (lines 17-23, 81, 117), a property of the data, not of the algorithm.
+  ``trainer_kwargs``, lines 131-156, and flag defaults, lines 159-169, are A-launch's).
+  Not modelled: (a) ``--conservative_factor`` (RS-launch:170, 181) is handed to
+  ``CQLTrainer``, but the release has no ``rlkit/torch/sac/cql.py``, and the original
+  trainer (A-cql:14-50) takes no such argument and no ``**kwargs``: run on it, the released
+  launcher stops with a TypeError. What the factor does is therefore not in the release;
+  the name suggests the paper's conservative (positive) shift, which here is ``--shifts``,
+  but that is a guess; (b) RS-launch loads only the first ``replay_buffer_size`` = 100,000
+  transitions of the dataset (lines 17-23, 81, 117), a property of the data, not of the
+  algorithm.
 * ``cql-authors``: ``Config()``, the original authors' MuJoCo command (Lagrange off, w = 5).
 * ``small``: ``paper`` with every network 64 wide at the paper's depth (3 hidden layers) and
   the behaviour-cloning warm-up as a fraction of the run's budget (``policy_eval_fraction``).
@@ -161,8 +163,8 @@ class Config:
 
 
 # What the reward-shifting authors ran (RS-README:37 on RS-launch), field by field; every
-# field not named here is A-launch's, which RS-launch keeps (its lines 113-181 differ only
-# by --conservative_factor and replay_buffer_size: see the module docstring).
+# field not named here is A-launch's, which RS-launch keeps (RS-launch differs from A-launch
+# only by --conservative_factor and the 100,000-transition buffer: see the module docstring).
 PAPER: dict[str, Any] = {
     "with_lagrange": True,  # RS-README:37 --lagrange_thresh=5.0 >= 0 keeps RS-launch:149 (RS-launch:182-183)
     "lagrange_thresh": 5.0,  # RS-README:37 --lagrange_thresh=5.0 (RS-launch:168, 180)
