@@ -12,6 +12,8 @@ bootstraps through it (gymnasium's terminated/truncated split).
 
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -48,6 +50,60 @@ def reward_columns(
         for b in shifts
     ]
     return np.stack(cols, axis=1).astype(np.float32)
+
+
+# Per row and member, what one update holds besides the batch itself: activations and their
+# gradients of a few hidden layers (a rough floor; 256-wide MLPs hold several times this).
+_ACTIVATION_FLOATS_PER_ROW = 2048
+
+
+def memory_estimate(
+    rows: int, obs_shape: tuple[int, ...], act_shape: tuple[int, ...], *, num_rewards: int = 1, num_masks: int = 0
+) -> int:
+    """Bytes of a buffer (or a batch) of ``rows`` float32 rows: obs, next obs, action, rewards, termination, masks."""
+    obs, act = math.prod(obs_shape), math.prod(act_shape)
+    return int(rows) * 4 * (2 * obs + act + num_rewards + 1 + num_masks)
+
+
+def batch_memory_estimate(
+    batch_size: int, obs_shape: tuple[int, ...], act_shape: tuple[int, ...], *, members: int = 1
+) -> int:
+    """A floor on the bytes one update of ``batch_size`` rows needs: the gathered batch plus activations."""
+    per_row = memory_estimate(1, obs_shape, act_shape, num_rewards=members) + 4 * members * _ACTIVATION_FLOATS_PER_ROW
+    return int(batch_size) * per_row
+
+
+def available_memory(device: str | torch.device = "cpu") -> int | None:
+    """Bytes the process may still allocate on ``device`` (None when unknown)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return int(free)
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(nbytes: int, what: str, *, device: str | torch.device = "cpu", fraction: float = 0.9) -> None:
+    """Refuse (``ConfigError``, one line) an allocation that cannot fit, before making it: a
+    ``--batch-size 1000000000`` is then a message, not a process killed for memory."""
+    from offshift.errors import ConfigError
+
+    free = available_memory(device)
+    if free is not None and nbytes > fraction * free:
+        raise ConfigError(f"{what} needs about {_gib(nbytes)} of memory, {_gib(free)} is available on {device}")
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:,.1f} GiB" if n >= 2**28 else f"{n / 2**20:,.0f} MiB"
 
 
 class Buffer:

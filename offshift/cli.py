@@ -59,6 +59,20 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as exc:  # a full, read-only or forbidden folder: one line, not a traceback
+        from offshift.atomic import UNWRITABLE
+
+        if exc.errno not in UNWRITABLE:
+            raise
+        print(f"offshift {args.command}: error: {exc.filename or 'a file'}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except RecursionError:  # pragma: no cover - a hostile input nested beyond what the parsers recurse
+        print(f"offshift {args.command}: error: input nested too deeply to read", file=sys.stderr)
+        return 2
+    except MemoryError:  # pragma: no cover - an allocation the estimates did not foresee
+        print(f"offshift {args.command}: error: out of memory (lower --batch-size or use a smaller dataset)",
+              file=sys.stderr)
+        return 2
     return int(result or 0)
 
 

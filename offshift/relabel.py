@@ -65,7 +65,17 @@ def shifted_rewards(
         assert gamma is not None
         r = np.where(terminations, scale * rewards.astype(np.float64) + shift / (1.0 - gamma), r)
     out_dtype = rewards.dtype if np.issubdtype(rewards.dtype, np.floating) else np.float32
-    return r.astype(out_dtype)
+    with np.errstate(over="ignore"):
+        out = r.astype(out_dtype)
+    overflow = ~np.isfinite(out) & np.isfinite(rewards)
+    if overflow.any():
+        i = int(np.flatnonzero(overflow)[0])
+        raise ConfigError(
+            f"shift {shift:g} with scale {scale:g} overflows the rewards' {np.dtype(out_dtype).name} "
+            f"(reward {float(rewards[i]):g} at index {i} becomes {float(r[i]):g}; the largest is "
+            f"{float(np.finfo(out_dtype).max):.4g})"
+        )
+    return out
 
 
 def relabel(
@@ -84,6 +94,11 @@ def relabel(
     new_rewards = shifted_rewards(
         data.rewards, data.terminations, shift=shift, scale=scale, terminal_mode=terminal_mode, gamma=gamma
     )
+    if len(data) and np.array_equal(new_rewards.view(np.uint8), np.ascontiguousarray(data.rewards).view(np.uint8)):
+        # The provenance would claim a shift that the data does not carry.
+        what = "is the identity" if (shift, scale) == (0.0, 1.0) else (
+            f"changes no reward at the rewards' {data.rewards.dtype} precision")
+        raise ConfigError(f"relabel with k={scale:g}, b={shift:g} {what}: the output would equal the source")
     step = {
         "op": "relabel",
         "source": data.meta.dataset_id or data.meta.source,

@@ -380,14 +380,14 @@ def select(spec: SweepSpec, only: Mapping[str, Sequence[str]] | None = None) -> 
     return [r for r in runs if _matches(r, only)]
 
 
-def plan(spec: SweepSpec, results: str | os.PathLike[str],
-         only: Mapping[str, Sequence[str]] | None = None, *, stale: list[str] | None = None) -> tuple[list[Job], int]:
+def plan(spec: SweepSpec, results: str | os.PathLike[str], only: Mapping[str, Sequence[str]] | None = None, *,
+         stale: list[str] | None = None, damaged: list[Path] | None = None) -> tuple[list[Job], int]:
     """Jobs for the (selected) runs not yet completed, and how many were skipped as done.
 
     A run counts as done only when its index entry says ``completed`` *and* its run record
     exists, loads and says ``completed`` under the same run key: the files, not the index,
     are the truth (a deleted or damaged ``runs/<key>/`` is trained again, and its key is
-    appended to ``stale``).
+    appended to ``stale``; record files that do not load are appended to ``damaged``).
     """
     index = Path(results) / "index"
     todo, skipped = [], 0
@@ -402,6 +402,9 @@ def plan(spec: SweepSpec, results: str | os.PathLike[str],
                 continue
             if stale is not None:
                 stale.append(key)
+            if damaged is not None:
+                damaged.extend(p for p in found.get(Path(results) / str(entry.get("record")) / "records" / ".damaged", ())
+                               if p not in damaged)
         single = {**single, "_key": key}
         if single["kind"] == "offline":
             g = config_hash({k: v for k, v in single.items() if k not in ("shift", "_key")})
@@ -442,14 +445,17 @@ def _record_done(results: Path, entry: Mapping[str, Any], cache: dict[Path, dict
     folder = results / rel / "records"
     if folder not in cache:
         done: dict[int, str] = {}
+        bad: list[Path] = []
         for f in sorted(folder.glob("*.json")) if folder.is_dir() else ():
             try:
                 rec = RunRecord.load(f)
             except RecordError:
+                bad.append(f)
                 continue
             if rec.status == "completed" and rec.final is not None:
                 done[rec.policy_index] = rec.run_key
         cache[folder] = done
+        cache[folder / ".damaged"] = bad  # type: ignore[assignment]
     have = cache[folder].get(policy)
     return have is not None and entry.get("record_key", have) == have
 
@@ -550,15 +556,11 @@ class SweepStopped(OffshiftError):
 
 
 def _disk_full(exc: BaseException) -> OSError | None:
-    """The out-of-space (or over-quota) OSError in ``exc``'s chain of causes, if any."""
-    seen: set[int] = set()
-    e: BaseException | None = exc
-    while e is not None and id(e) not in seen:
-        seen.add(id(e))
-        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
-            return e
-        e = e.__cause__ or e.__context__
-    return None
+    """The OSError in ``exc``'s chain of causes that says no later job can write either (a full,
+    over-quota or read-only results folder), if any."""
+    from offshift.atomic import unwritable
+
+    return unwritable(exc)
 
 
 def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, command: str | None = None) -> dict[str, Any]:
@@ -596,9 +598,12 @@ def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, comman
             raise
         except BaseException as exc:  # a failed run must not stop the sweep ...
             full = _disk_full(exc)
-            if full is not None:  # ... but a full disk fails every run after it: stop instead
+            if full is not None and full.errno in (errno.ENOSPC, errno.EDQUOT):  # a full disk fails every later run
                 raise SweepStopped(f"sweep stopped: no space left on the device holding {results} ({full}); "
                                    "completed runs are kept, free some space and run the sweep again") from None
+            if full is not None:
+                raise SweepStopped(f"sweep stopped: cannot write under {results} ({full}); completed runs are kept, "
+                                   "make the folder writable and run the sweep again") from None
             msg = f"{type(exc).__name__}: {exc}"
             for key in job.run_keys:
                 write_json_atomic(index / f"{key}.idx", {"status": "failed", "record": str(Path("runs") / job.key),
@@ -651,6 +656,38 @@ def threads_per_worker(workers: int, threads: int | None = None) -> int:
     return 1
 
 
+def _worker_init(parent: int) -> None:
+    """Make a pool worker die with the sweep that started it.
+
+    A ``kill -9`` of the sweep gives its pool no chance to stop the workers, and the jobs
+    already queued to them would still start. On Linux the kernel sends the worker SIGKILL
+    when its parent dies (``PR_SET_PDEATHSIG``); elsewhere (and for the race where the parent
+    died before this ran) a watchdog thread exits as soon as the parent is gone. A killed job
+    resumes from its last checkpoint on the next sweep (its lock is stale then).
+    """
+    import signal
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            time.sleep(0.5)
+
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=watch, name="offshift-parent-watch", daemon=True).start()
+
+
 def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: int | None = None,
               command: str | None = None,
               on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
@@ -667,7 +704,8 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(run_job, dataclasses.asdict(j), results, threads, command) for j in jobs]
         try:
             for fut in as_completed(futures):
@@ -750,7 +788,8 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
     results = str(results)
     _check_results_folder(Path(results), create=not dry_run)
     stale: list[str] = []
-    jobs, skipped = plan(spec, results, only, stale=stale)
+    damaged: list[Path] = []
+    jobs, skipped = plan(spec, results, only, stale=stale, damaged=damaged)
     check_inputs(spec, jobs, spec_path)
     total_runs = sum(len(j.run_keys) for j in jobs) + skipped
     summary: dict[str, Any] = {"spec": spec.name, "runs": total_runs, "skipped": skipped, "jobs": len(jobs),
@@ -758,6 +797,11 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
     if stale:
         print(f"sweep {spec.name}: {len(stale)} run(s) marked completed in {results}/index have no valid completed "
               "record under runs/ (deleted or damaged); training them again", file=sys.stderr)
+    if damaged and not dry_run:  # set aside, not deleted: readers skip them, and nothing is lost
+        for f in damaged:
+            f.replace(f.with_name(f.name + ".damaged"))
+        print(f"sweep {spec.name}: set aside {len(damaged)} damaged record(s) as *.json.damaged: "
+              + ", ".join(str(f) for f in damaged[:3]) + (" ..." if len(damaged) > 3 else ""), file=sys.stderr)
     if dry_run:
         summary["plan"] = [j.describe() for j in jobs]
         return summary
@@ -797,19 +841,16 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
 
 
 def _check_results_folder(results: Path, *, create: bool) -> None:
-    """The results folder must be a folder this process can write (probe with a file, as root ignores modes)."""
+    """The results folder must be a folder this process can write (a probe file: root ignores modes)."""
+    from offshift.atomic import OutputError, check_writable
+
     if results.exists() and not results.is_dir():
         raise ConfigError(f"--results {results}: is a file, expected a results folder")
-    if not create:
-        return
-    try:
-        (results / "index").mkdir(parents=True, exist_ok=True)
-        probe = results / "index" / f".probe-{os.getpid()}"
-        with open(probe, "w") as f:
-            f.write("ok")
-        probe.unlink()
-    except OSError as exc:
-        raise ConfigError(f"--results {results}: cannot write there ({exc.strerror or exc})") from None
+    if create:
+        try:
+            check_writable(results / "index", "results folder")
+        except OutputError as exc:
+            raise OutputError(f"--results {exc}") from None
 
 
 def check_inputs(spec: SweepSpec, jobs: Sequence[Job], spec_path: str | os.PathLike[str] = "spec") -> None:
@@ -825,6 +866,10 @@ def check_inputs(spec: SweepSpec, jobs: Sequence[Job], spec_path: str | os.PathL
         if j.kind == "offline" and p["algo"] not in configs:  # presets and overrides make a valid Config
             configs.add(p["algo"])
             try:
+                from offshift.algos.registry import algorithm_module
+                from offshift.train import check_overrides
+
+                check_overrides(algorithm_module(p["algo"], kind="offline"), _tuples(p["overrides"]), flag="")
                 _batch_size(p["algo"], p["preset"], p["overrides"])
             except ConfigError as exc:
                 raise ConfigError(f"{spec_path}: overrides.{p['algo']}: {exc}") from None

@@ -987,16 +987,20 @@ def train_offline(
         check_warmup(f"{run.algo}.{name}", getattr(algo_config, name), run.trainer.steps)
 
     M = len(run.shifts)
-    # One batch size, in one place: the algorithm's Config (what the record's algo_config says).
+    # One batch size: the Trainer samples what the record's algo_config says. Set in one of the two
+    # places (the Trainer's, or the algorithm's overrides/preset), it wins; set differently in both, refused.
     trainer_cfg = run.trainer
     algo_batch = getattr(algo_config, "batch_size", None)
     if isinstance(algo_batch, int) and algo_batch != trainer_cfg.batch_size:
-        if trainer_cfg.batch_size != TrainerConfig.__dataclass_fields__["batch_size"].default:
+        if trainer_cfg.batch_size == TrainerConfig.__dataclass_fields__["batch_size"].default:
+            trainer_cfg = dataclasses.replace(trainer_cfg, batch_size=algo_batch)  # the algorithm's (BCQ 100)
+        elif "batch_size" not in run.overrides:
+            algo_config = dataclasses.replace(algo_config, batch_size=trainer_cfg.batch_size)
+        else:
             raise ConfigError(
                 f"trainer batch_size {trainer_cfg.batch_size} disagrees with {run.algo} batch_size {algo_batch}; "
-                "set it once, in the algorithm's overrides"
+                "set it in one place"
             )
-        trainer_cfg = dataclasses.replace(trainer_cfg, batch_size=algo_batch)
     from offshift.buffer import batch_memory_estimate, check_memory, memory_estimate
 
     obs_shape, act_shape = tuple(data.observations.shape[1:]), tuple(data.actions.shape[1:])

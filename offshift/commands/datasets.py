@@ -150,6 +150,10 @@ def run_info(args: argparse.Namespace) -> int:
     resolved = io.resolve(args.target)
     card = get_card(resolved.card) if resolved.card else None
     data = io.load(args.target, allow_nonfinite=args.allow_nonfinite)
+    if len(data) == 0:
+        from offshift.errors import DatasetError
+
+        raise DatasetError(f"{data.meta.source or args.target}: has no transitions (an empty dataset)")
     s = data.summary()
     if args.json:
         if card is not None:

@@ -63,8 +63,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _num(x: float) -> str:
-    """A number as Minari-id-safe text: 0.5 -> 0p5, 1e-05 -> 1em05."""
-    return f"{x:g}".replace(".", "p").replace("-", "m").replace("+", "")
+    """A number as Minari-id-safe text: 0.5 -> 0p5, 1e-05 -> 1em05, 0.1000001 -> 0p1000001.
+
+    Every digit of the shortest round-trip form (``repr``): two different shifts never derive
+    the same name (``:g`` kept six digits, so ``0.1000001`` named ``0.1``'s dataset).
+    """
+    text = repr(float(x))
+    text = text[:-2] if text.endswith(".0") else text
+    return text.replace(".", "p").replace("-", "m").replace("+", "")
 
 
 def shift_tag(shift: float, scale: float = 1.0, terminal_mode: str = "plain", gamma: float | None = None) -> str:
@@ -132,6 +138,8 @@ def run(args: argparse.Namespace) -> int:
         _check_writable(target)
 
     data = io.load(args.source, allow_nonfinite=args.allow_nonfinite)
+    if len(data) == 0:
+        raise DatasetError(f"{src.path or args.source}: has no transitions; nothing to relabel")
     check_reshift(data.meta, shifting=True, allow=args.allow_reshift, where=str(src.path or args.source))
     new = relabel(data, shift=args.shift, scale=args.scale, terminal_mode=args.terminal_mode, gamma=args.gamma)
     if fmt == "minari":

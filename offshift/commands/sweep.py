@@ -22,20 +22,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--only", action="append", default=[], metavar="FIELD=V1,V2",
                    help="run only the runs whose FIELD is one of the values (repeatable; fields: env, dataset, "
                    "algo, label, terminal_mode, seed, shift, scale); the same keys as in the full sweep")
+    p.add_argument("--max-runs", type=int, default=None, metavar="N",
+                   help="refuse a spec that expands to more than N runs (default 5,000), before expanding it")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from offshift.errors import ConfigError
-    from offshift.sweep import parse_only, sweep
+    from offshift.sweep import MAX_RUNS, parse_only, sweep
 
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    if args.max_runs is not None and args.max_runs < 1:
+        raise ConfigError(f"--max-runs must be >= 1, got {args.max_runs}")
     if args.address is not None and args.executor != "ray":
         raise ConfigError(f"--address names a Ray cluster; it needs --executor ray (got --executor {args.executor})")
     summary = sweep(args.spec, args.results, workers=args.workers, threads=args.threads, executor=args.executor, address=args.address,
-                    command=args.command_line, dry_run=args.dry_run, only=parse_only(args.only))
+                    command=args.command_line, dry_run=args.dry_run, only=parse_only(args.only),
+                    max_runs=args.max_runs or MAX_RUNS)
     if args.dry_run:
         print(f"{summary['runs']} runs, {summary['skipped']} done, {summary['jobs']} jobs to run:")
         for line in summary["plan"]:

@@ -83,7 +83,14 @@ def _float(name: str, text: str | None) -> float | None:
 
 
 def build_run(args: argparse.Namespace) -> Any:
-    from offshift.train import OfflineRunConfig, TrainerConfig, build_algo_config, parse_shifts, resolve_device
+    from offshift.train import (
+        OfflineRunConfig,
+        TrainerConfig,
+        build_algo_config,
+        check_overrides,
+        parse_shifts,
+        resolve_device,
+    )
     from offshift.algos.registry import algorithm_module
 
     module = algorithm_module(args.algo, kind="offline")  # unknown algorithm -> ConfigError
@@ -104,6 +111,7 @@ def build_run(args: argparse.Namespace) -> Any:
         if "batch_size" in overrides and overrides["batch_size"] != args.batch_size:
             raise ConfigError(f"--batch-size {args.batch_size} disagrees with --set batch_size={overrides['batch_size']}")
         overrides["batch_size"] = args.batch_size
+    check_overrides(module, overrides, "--set")
     gamma = _float("--gamma", args.gamma)
     algo_config, _ = build_algo_config(module, args.preset, overrides, gamma)
     batch_size = getattr(algo_config, "batch_size", 256)

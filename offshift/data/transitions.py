@@ -145,9 +145,24 @@ class Transitions:
         if not allow_nonfinite and n > 0 and not np.all(np.isfinite(self.rewards)):
             bad = int(np.flatnonzero(~np.isfinite(self.rewards))[0])
             raise DatasetError(
-                f"{where}: field 'rewards' has a non-finite value at index {bad} "
-                f"({self.rewards[bad]}); pass --allow-nonfinite to accept it"
+                f"{where}: field 'rewards' has a non-finite value at index {bad} ({self.rewards[bad]}); "
+                "training needs finite data (`offshift relabel` and `datasets info` accept it with --allow-nonfinite)"
             )
+        if not allow_nonfinite and n > 0:
+            # NaN inputs make every loss NaN; say so here, not as a diverged run blaming the learning rate.
+            for name in ("observations", "next_observations", "actions"):
+                arr = getattr(self, name)
+                if arr.dtype.kind != "f":
+                    continue
+                finite = np.isfinite(arr).reshape(n, -1).all(axis=1)
+                if not finite.all():
+                    row = int(np.flatnonzero(~finite)[0])
+                    value = arr[row].reshape(-1)[~np.isfinite(arr[row].reshape(-1))][0]
+                    raise DatasetError(
+                        f"{where}: field '{name}' has a non-finite value at row {row} ({value}); "
+                        "training needs finite data (`offshift relabel` and `datasets info` accept it with "
+                        "--allow-nonfinite)"
+                    )
 
     # -- views --------------------------------------------------------------------------
     def __len__(self) -> int:
