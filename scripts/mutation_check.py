@@ -114,14 +114,17 @@ def environment(copy: Path) -> dict[str, str]:
 
 
 def run_tests(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[str, str]:
-    """``("pass" | "fail" | "timeout", last lines of output)``."""
+    """``("pass" | "fail" | "timeout", why)``: the first failure's test id and error line."""
     cmd = [python_executable(), "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests]
     try:
         proc = subprocess.run(cmd, cwd=copy, env=environment(copy), capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         return "timeout", ""
-    tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-5:])
-    return ("pass" if proc.returncode == 0 else "fail"), tail
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    failed = [ln for ln in lines if ln.startswith(("FAILED", "ERROR"))]
+    errors = [ln for ln in lines if ln.startswith("E ")]
+    why = " | ".join([*failed[:1], *(e.strip()[:200] for e in errors[:1])]) or "\n".join(lines[-5:])
+    return ("pass" if proc.returncode == 0 else "fail"), why
 
 
 def check_imports_copy(copy: Path) -> None:
@@ -139,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--group", action="append", default=[], metavar="FILE",
                     help="run only the mutants of scripts/mutants/FILE.toml (repeatable)")
     ap.add_argument("--list", action="store_true", help="list the mutants and exit")
+    ap.add_argument("-v", "--verbose", action="store_true", help="also print which test failed, and how, per mutant")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per test run (default 600)")
     args = ap.parse_args(argv)
 
@@ -193,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             path.write_text(original.replace(m.old, m.new))
             try:
                 t = time.perf_counter()
-                verdict, _ = run_tests(copy, m.tests, args.timeout)
+                verdict, why = run_tests(copy, m.tests, args.timeout)
                 took = time.perf_counter() - t
             finally:
                 path.write_text(original)
@@ -201,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
             counts[status] += 1
             extra = " (timeout)" if verdict == "timeout" else ""
             print(f"{status:7s}  {m.name:{width}s}  {m.description}{extra}  [{took:.0f}s]", flush=True)
+            if args.verbose and verdict == "fail":
+                print(f"         {'':{width}s}  -> {why}", flush=True)
 
     summary = f"{counts['CAUGHT']} caught, {counts['MISSED']} missed"
     if counts["INVALID"]:
