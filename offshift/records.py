@@ -205,6 +205,11 @@ class RunRecord:
         unknown = set(d) - names
         if unknown:
             raise RecordError(f"run record has unknown fields {sorted(unknown)}")
+        missing = sorted(f.name for f in dataclasses.fields(cls) if f.name not in d and f.default is dataclasses.MISSING
+                         and f.default_factory is dataclasses.MISSING)
+        if missing:
+            raise RecordError(f"run record lacks field '{missing[0]}'")
+        _check_types(d, _RECORD_TYPES, "")
         point = lambda p: None if p is None else EvalPoint(  # noqa: E731
             step=int(p["step"]),
             mean_return=float(p["mean_return"]),
@@ -238,16 +243,90 @@ class RunRecord:
             raw = json.loads(path.read_text())
         except FileNotFoundError:
             raise RecordError(f"{path}: no such run record") from None
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
             raise RecordError(f"{path}: not a readable run record ({exc})") from None
+        except RecursionError:
+            raise RecordError(f"{path}: not a run record (nested too deeply)") from None
         if not isinstance(raw, dict):
             raise RecordError(f"{path}: not a run record (top level is {type(raw).__name__})")
         try:
             return cls.from_dict(raw)
         except RecordError as exc:
             raise RecordError(f"{path}: {exc}") from None
-        except (KeyError, TypeError, ValueError) as exc:
-            raise RecordError(f"{path}: malformed run record ({exc})") from None
+        except (KeyError, TypeError, ValueError, RecursionError) as exc:
+            raise RecordError(f"{path}: malformed run record ({type(exc).__name__}: {exc})") from None
+
+
+# -- reading hostile files ----------------------------------------------------------------
+# What each stored field may hold, so that a mistyped record ("seed": "9", "shift": "text") is
+# a RecordError naming the field, not a record that loads wrong or a TypeError later on.
+_NONFINITE = ("nan", "inf", "-inf")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return (isinstance(v, (int, float)) and not isinstance(v, bool)) or v in _NONFINITE  # 'nan': see _jsonable
+
+
+_KINDS: dict[str, tuple[Any, str]] = {
+    "str": (lambda v: isinstance(v, str), "a string"),
+    "str?": (lambda v: v is None or isinstance(v, str), "a string or null"),
+    "int": (_is_int, "an integer"),
+    "number": (_is_number, "a number"),
+    "number?": (lambda v: v is None or _is_number(v), "a number or null"),
+    "bool?": (lambda v: v is None or isinstance(v, bool), "true, false or null"),
+    "table": (lambda v: isinstance(v, dict), "a table (JSON object)"),
+    "table?": (lambda v: v is None or isinstance(v, dict), "a table (JSON object) or null"),
+    "numbers": (lambda v: isinstance(v, list) and all(_is_number(x) for x in v), "a list of numbers"),
+    "ints": (lambda v: isinstance(v, list) and all(_is_int(x) for x in v), "a list of integers"),
+    "tables": (lambda v: isinstance(v, list) and all(isinstance(x, dict) for x in v), "a list of tables"),
+}
+_POINT_TYPES = {"step": "int", "mean_return": "number", "std_return": "number", "normalized_score": "number?",
+                "returns": "numbers", "lengths": "ints"}
+_RECORD_TYPES: dict[str, Any] = {
+    "run_key": "str", "group_key": "str", "algorithm": "str", "kind": "str", "env_id": "str", "preset": "str?",
+    "algo_config": "table", "trainer_config": "table",
+    "dataset": ("table?", {"dataset_id": "str?", "source": "str?", "checksum": "str", "env_id": "str?",
+                           "transitions": "int", "episodes": "int"}),
+    "shift": "number?", "shifts": "numbers", "scale": "number", "reward_transform": "table?", "terminal_mode": "str",
+    "gamma": "number?", "shift_via": "str", "seed": "int", "policy_index": "int", "num_policies": "int",
+    "members": "int", "device": "str", "references": "table?", "eval_env": "str?", "eval_seeds": "ints",
+    "curve": ("tables", _POINT_TYPES), "final": ("table?", _POINT_TYPES), "best": ("table?", _POINT_TYPES),
+    "train_episodes": ("tables", {"step": "int", "episode_return": "number", "length": "int"}),
+    "status": "str", "error": "str?", "steps_done": "int", "env_steps": "int", "wall_time_s": "number",
+    "updates_per_s": "number?",
+    "code": ("table?", {"version": "str", "commit": "str?", "dirty": "bool?"}),
+    "packages": "table", "machine": "table", "command": "str?", "created": "str?", "extra": "table", "schema": "int",
+}
+
+
+def _check_types(d: Mapping[str, Any], types: Mapping[str, Any], prefix: str) -> None:
+    """Raise :class:`RecordError` naming the first field whose value has the wrong type."""
+    for name, spec in types.items():
+        if name not in d:
+            continue
+        kind, inner = spec if isinstance(spec, tuple) else (spec, None)
+        ok, what = _KINDS[kind]
+        value = d[name]
+        where = f"{prefix}{name}"
+        if not ok(value):
+            shown = json.dumps(value)[:60] if not isinstance(value, (dict, list)) else type(value).__name__
+            raise RecordError(f"field '{where}' must be {what}, got {shown}")
+        if inner is None or value is None:
+            continue
+        items = value if isinstance(value, list) else [value]
+        for i, item in enumerate(items):
+            sub = f"{where}[{i}]." if isinstance(value, list) else f"{where}."
+            missing = [k for k in inner if k not in item]
+            if missing:
+                raise RecordError(f"field '{sub}{missing[0]}' is missing")
+            _check_types(item, inner, sub)
+    status = d.get("status")
+    if not prefix and status is not None and status not in STATUSES:
+        raise RecordError(f"field 'status' must be one of {', '.join(STATUSES)}, got {json.dumps(status)[:60]}")
 
 
 def _jsonable(obj: Any) -> Any:

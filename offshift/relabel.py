@@ -94,11 +94,21 @@ def relabel(
     new_rewards = shifted_rewards(
         data.rewards, data.terminations, shift=shift, scale=scale, terminal_mode=terminal_mode, gamma=gamma
     )
+    # The provenance must not claim a shift that the data does not carry.
     if len(data) and np.array_equal(new_rewards.view(np.uint8), np.ascontiguousarray(data.rewards).view(np.uint8)):
-        # The provenance would claim a shift that the data does not carry.
         what = "is the identity" if (shift, scale) == (0.0, 1.0) else (
             f"changes no reward at the rewards' {data.rewards.dtype} precision")
         raise ConfigError(f"relabel with k={scale:g}, b={shift:g} {what}: the output would equal the source")
+    if len(data) and shift != 0.0:
+        scaled = shifted_rewards(data.rewards, data.terminations, shift=0.0, scale=scale)
+        lost = new_rewards == scaled
+        if lost.any():
+            i = int(np.flatnonzero(lost)[0])
+            raise ConfigError(
+                f"shift {shift:g} is lost to rounding in {int(lost.sum()):,} of {len(data):,} rewards at the rewards' "
+                f"{data.rewards.dtype} precision (e.g. {float(data.rewards[i]):g} at index {i}); the output would not "
+                "carry the shift its provenance records"
+            )
     step = {
         "op": "relabel",
         "source": data.meta.dataset_id or data.meta.source,

@@ -74,19 +74,66 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ps.set_defaults(func=run_suite)
 
 
+def _local_datasets(root: Any) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """Every dataset folder under the Minari root (``<id>/data/``): readable metadata by id, and the
+    problem of each one whose ``metadata.json`` is missing or unreadable (shown, not hidden)."""
+    import os
+    from pathlib import Path
+
+    local: dict[str, dict[str, Any]] = {}
+    broken: dict[str, str] = {}
+    root = Path(root)
+    if not root.is_dir():
+        return local, broken
+    for folder, dirs, _files in os.walk(root):
+        here = Path(folder)
+        if len(here.relative_to(root).parts) > 8:
+            dirs[:] = []
+            continue
+        if "data" not in dirs or here == root:
+            continue
+        dirs[:] = [d for d in dirs if d != "data"]
+        dataset_id = here.relative_to(root).as_posix()
+        meta = here / "data" / "metadata.json"
+        try:
+            raw = json.loads(meta.read_text())
+        except FileNotFoundError:
+            broken[dataset_id] = f"{meta}: no metadata.json"
+            continue
+        except (OSError, ValueError, RecursionError) as exc:
+            broken[dataset_id] = f"{meta}: unreadable metadata.json ({type(exc).__name__}: {' '.join(str(exc).split())[:120]})"
+            continue
+        if not isinstance(raw, dict):
+            broken[dataset_id] = f"{meta}: metadata.json is not a JSON object"
+            continue
+        local[dataset_id] = raw
+    return dict(sorted(local.items())), dict(sorted(broken.items()))
+
+
+def _cards_and_problems() -> tuple[list[Any], dict[str, str]]:
+    """Every card that loads, and the error of each one that does not (one bad card hides no other)."""
+    from offshift.data.cards import datasets_dir, load_card
+    from offshift.errors import OffshiftError
+
+    folder = datasets_dir()
+    cards, problems = [], {}
+    for path in sorted(folder.glob("*.toml")) if folder.is_dir() else ():
+        try:
+            cards.append(load_card(path))
+        except (OffshiftError, UnicodeDecodeError, RecursionError) as exc:
+            problems[path.stem] = str(exc) if isinstance(exc, OffshiftError) else f"{path}: {type(exc).__name__}"
+    return cards, problems
+
+
 def run_list(args: argparse.Namespace) -> int:
-    import warnings
-
-    import minari
-
-    from offshift.data.cards import datasets_dir, list_cards
+    from offshift.data.cards import datasets_dir
     from offshift.data.minari_io import minari_root
 
     root = minari_root()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # misconfigured folders are skipped by Minari with a warning
-        local = minari.list_local_datasets()
-    cards = list_cards()
+    local, broken = _local_datasets(root)
+    cards, bad_cards = _cards_and_problems()
+    for problem in [*broken.values(), *bad_cards.values()]:
+        print(f"offshift datasets: warning: {problem}", file=sys.stderr)
     card_rows = []
     for c in cards:
         built = (root / c.dataset_id / "data").is_dir()
@@ -98,25 +145,27 @@ def run_list(args: argparse.Namespace) -> int:
         out = {
             "minari_root": str(root),
             "local": [{"dataset_id": k, "episodes": v.get("total_episodes"), "steps": v.get("total_steps"),
-                       "size_mb": v.get("dataset_size"), "format": v.get("data_format")} for k, v in local.items()],
-            "cards": card_rows,
+                       "size_mb": v.get("dataset_size"), "format": v.get("data_format")} for k, v in local.items()]
+            + [{"dataset_id": k, "error": e} for k, e in broken.items()],
+            "cards": card_rows + [{"name": k, "error": e} for k, e in bad_cards.items()],
         }
         print(json.dumps(out, indent=2))
         return 0
     print(f"Local Minari datasets ({root}):")
-    if not local:
+    if not local and not broken:
         print("  (none)")
     rows = [[k, str(v.get("data_format", "?")), _count(v.get("total_episodes")), _count(v.get("total_steps")),
              f"{v.get('dataset_size', 0)} MB"] for k, v in local.items()]
+    rows += [[k, "unreadable", "?", "?", "?"] for k in broken]
     _table(["id", "format", "episodes", "steps", "size"], rows)
     print(f"\nDataset cards ({datasets_dir()}):")
-    if not card_rows:
+    if not card_rows and not bad_cards:
         print("  (none)")
     _table(["card", "dataset id", "env", "policy", "policy return", "transitions", "status"],
            [[r["name"], r["dataset_id"], r["env_id"], r["policy"],
              " / ".join(f"{i['mean_return']:.6g}" for i in r["policy_info"]) or "-", _count(r["transitions"]),
              "built" if r["built"] else f"shipped: {r['shipped']}" if r["shipped"] else "not built"]
-            for r in card_rows])
+            for r in card_rows] + [[name, "-", "-", "-", "-", "-", "invalid card (see warning)"] for name in bad_cards])
     return 0
 
 
@@ -129,9 +178,10 @@ def _policy_infos(card: Any) -> list[dict[str, Any]]:
 
 
 def _count(n: Any) -> str:
-    if n is None:
+    try:
+        n = int(n)
+    except (TypeError, ValueError):  # absent, or a hostile metadata.json
         return "?"
-    n = int(n)
     return f"{n / 1e6:.3g}M" if n >= 1_000_000 else f"{n / 1e3:.3g}k" if n >= 10_000 else str(n)
 
 

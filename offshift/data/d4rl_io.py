@@ -271,7 +271,8 @@ def save_d4rl(
     except FileExistsError:
         raise DatasetError(f"{path}: file already exists (pass --force to replace it)") from None
     except OSError as exc:
-        raise DatasetError(f"{path}: cannot write the file ({exc.strerror or exc})") from None
+        reason = " ".join(str(exc.strerror or exc).split())[:300]  # HDF5's messages span lines
+        raise DatasetError(f"{path}: cannot write the file ({reason})") from None
     return path
 
 

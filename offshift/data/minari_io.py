@@ -47,6 +47,7 @@ go to ``data/offshift_extras.hdf5``, a side file that Minari ignores.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -712,6 +713,7 @@ def save_minari(
     obs_json, act_json = _spaces_json(data)
 
     namespace = check_dataset_id(dataset_id)[0]
+    _check_free_space(data, dest)
     created = [p for p in _namespace_dirs(base, namespace) if not p.exists()]
     try:
         with atomic_path(dest, overwrite=force, is_dir=True) as tmp:
@@ -733,12 +735,47 @@ def save_minari(
         raise DatasetError(f"{dest}: Minari dataset '{dataset_id}' already exists (pass --force to replace it)") from None
     except OSError as exc:
         _remove_empty(created)
-        raise DatasetError(f"{dest}: cannot write the dataset ({exc.strerror or exc})") from None
+        raise DatasetError(f"{dest}: cannot write the dataset ({_os_reason(exc)})") from None
     except BaseException:
         _remove_empty(created)
         raise
     _write_namespace_metadata(base, namespace)
     return dest
+
+
+def _os_reason(exc: OSError) -> str:
+    """One line for an OSError; HDF5's messages span lines and bury the errno."""
+    text = " ".join(str(exc.strerror or exc).split())
+    if exc.errno == errno.ENOSPC or "errno = 28" in text or "No space left" in text:
+        return "no space left on the device"
+    return text[:300]
+
+
+def written_size_estimate(data: Transitions) -> int:
+    """A slight over-estimate of the bytes :func:`save_minari` writes: the arrays twice (main file and
+    flat index), per-episode HDF5 objects, and a fixed overhead (measured on the shipped -10k data)."""
+    arrays = sum(getattr(data, k).nbytes for k in ("observations", "actions", "rewards", "terminations", "truncations"))
+    arrays += sum(np.asarray(v).nbytes for v in data.extras.values())
+    obs_row = data.observations[:1].nbytes
+    return int(1.1 * (2 * (arrays + data.num_episodes * obs_row) + 3072 * data.num_episodes) + (1 << 16))
+
+
+def _check_free_space(data: Transitions, dest: Path) -> None:
+    """Refuse to start a write that cannot fit: HDF5 hit by ENOSPC halfway through many small objects
+    can crash the interpreter (a segfault and thousands of lines of stderr) instead of raising."""
+    import shutil
+
+    probe = dest
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        free = shutil.disk_usage(probe).free
+    except OSError:
+        return
+    need = written_size_estimate(data)
+    if need > free:
+        raise DatasetError(f"{dest}: not enough space to write the dataset (needs about {need / 2**20:,.1f} MiB, "
+                           f"{free / 2**20:,.1f} MiB free on the device holding {probe})")
 
 
 def _namespace_dirs(base: Path, namespace: str | None) -> list[Path]:
@@ -892,16 +929,19 @@ def _write_flat(
     """Write the flat arrays of a dataset's episodes; ``stamp`` -> attributes, ``texts`` -> string datasets."""
     import h5py
 
+    meta_text = json.dumps(ep_meta, default=_json_default)
+    content = _content_crc(obs_rows, lengths, columns, meta_text, infos)
     with h5py.File(path, "w") as f:
         for k, v in stamp.items():
             f.attrs[k] = v
+        f.attrs[CONTENT_CRC] = content
         for k, v in (texts or {}).items():
             f.create_dataset(k, data=v, dtype=h5py.string_dtype())
         f.create_dataset("observation_rows", data=obs_rows)
         for key in _FLAT_COLUMNS:
             f.create_dataset(key, data=columns[key])
         f.create_dataset("lengths", data=np.asarray(lengths, np.int64))
-        f.create_dataset("episode_metadata", data=json.dumps(ep_meta, default=_json_default), dtype=h5py.string_dtype())
+        f.create_dataset("episode_metadata", data=meta_text, dtype=h5py.string_dtype())
         if infos:  # creation order kept, so extras come back in the order the source stores them
             values_g = f.create_group("infos", track_order=True)
             rows_g = f.create_group("info_rows", track_order=True)
@@ -910,8 +950,36 @@ def _write_flat(
                 rows_g.create_dataset(name.replace("/", "\\"), data=np.asarray(rows, np.int64))
 
 
+CONTENT_CRC = "content_crc32"
+"""Attribute of a flat file: CRC-32 of everything it holds. The stamps say which source it stands
+for; this says it still holds what was written (a tampered reward, a flipped bit), so offshift and
+``minari.load_dataset`` never read different data from one folder."""
+
+
+def _content_crc(obs_rows: np.ndarray, lengths: np.ndarray, columns: Mapping[str, np.ndarray], meta_text: Any,
+                 infos: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> int:
+    def add(crc: int, arr: Any) -> int:
+        a = np.ascontiguousarray(arr)
+        if a.dtype.kind in "biufc":
+            return zlib.crc32(a.reshape(-1).view(np.uint8), zlib.crc32(f"{a.dtype.str}{a.shape}".encode(), crc))
+        return zlib.crc32(repr([x.decode() if isinstance(x, bytes) else str(x) for x in a.reshape(-1).tolist()]).encode(),
+                          crc)
+
+    crc = add(0, obs_rows)
+    crc = add(crc, np.asarray(lengths, np.int64))
+    for key in _FLAT_COLUMNS:
+        crc = add(crc, columns[key])
+    text = meta_text.decode("utf-8") if isinstance(meta_text, bytes) else str(meta_text)
+    crc = zlib.crc32(text.encode("utf-8"), crc)
+    for name, (values, rows) in infos.items():
+        crc = zlib.crc32(name.encode(), crc)
+        crc = add(add(crc, values), np.asarray(rows, np.int64))
+    return crc
+
+
 def _read_flat(path: Path, total: int, accept: Callable[[Any], bool]) -> _Loaded | None:
-    """A flat file's content, or None when it is absent, not ``accept``-ed, damaged or inconsistent."""
+    """A flat file's content, or None when it is absent, not ``accept``-ed, damaged, inconsistent,
+    or its content checksum does not match (then the episodes are read instead)."""
     import h5py
 
     from offshift.data._hdf5 import dataset_to_array
@@ -927,7 +995,8 @@ def _read_flat(path: Path, total: int, accept: Callable[[Any], bool]) -> _Loaded
                 return None
             n = int(lengths.sum())
             cols = {k: f[k][()] for k in _FLAT_COLUMNS}
-            metadata = json.loads(dataset_to_array(f["episode_metadata"])[()])
+            meta_text = dataset_to_array(f["episode_metadata"])[()]
+            metadata = json.loads(meta_text)
             infos: dict[str, tuple[np.ndarray, np.ndarray]] = {}
             if "infos" in f:
                 for name, ds in f["infos"].items():
@@ -943,8 +1012,13 @@ def _read_flat(path: Path, total: int, accept: Callable[[Any], bool]) -> _Loaded
                 or any(rows.shape != (total,) or int(rows.sum()) != len(values) for values, rows in infos.values())
             ):
                 return None
+            rows_mapped = fast.read(obs.id)
+            if CONTENT_CRC not in f.attrs or int(f.attrs[CONTENT_CRC]) != _content_crc(
+                rows_mapped, lengths, cols, meta_text, infos
+            ):
+                return None  # tampered or damaged (or written before it carried a checksum)
             # gather straight from the memory-mapped rows (one copy less than reading them first)
-            arrays = _gather(fast.read(obs.id), lengths)
+            arrays = _gather(rows_mapped, lengths)
     except (OSError, KeyError, ValueError, TypeError, RuntimeError):
         return None  # a damaged cache is not an error: read the episodes instead
     arrays.update({k: cols[k] for k in ("actions", "rewards")})
