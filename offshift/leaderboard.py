@@ -510,6 +510,11 @@ def _stats_paragraph(rows: Sequence[Row], baseline: str | None) -> str:
     if ns:
         floor = (f" With n pairs the smallest attainable p is 2/2^n ({', '.join(f'n = {n}: {stats.min_attainable_p(n):.2g}' for n in ns)})"
                  f", and Holm needs the smallest p of the {len(judged)} judged cells below {stats.ALPHA / len(judged):.2g}.")
+    compared = sum(r.paired is not None for r in rows)
+    if compared:
+        need = stats.pairs_needed(compared)
+        floor += (f" With the {compared} compared cells of this leaderboard, a verdict needs at least {need} seed pairs "
+                  f"in a cell (2/2^n <= {stats.ALPHA}/{compared}).")
     return (
         f"**Verdicts** ({len(judged)} judged cells): {counts['better']} better, {counts['worse']} worse, "
         f"{counts['no difference shown']} no difference shown; {counts[f'not judged: n < {stats.MIN_PAIRS}']} not judged "
@@ -580,8 +585,9 @@ def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str],
 
 
 def md_paragraph(text: str) -> str:
-    """A user's summary paragraph: kept as Markdown, but HTML escaped and folded to one line."""
-    return html.escape(" ".join(text.split()), quote=False)
+    """A user's summary paragraph: kept as Markdown, folded to one line, with ``<`` escaped so
+    that it cannot open an HTML tag."""
+    return " ".join(text.split()).replace("<", "&lt;")
 
 
 def aggregates_markdown(aggs: Sequence[Aggregate], baseline: str | None) -> list[str]:
@@ -679,7 +685,7 @@ def write_leaderboard(
         colours = shift_colours([r.key.shift for r in rows])
         plot_intervals(rows, out_dir / "intervals.png", baseline=baseline, colours=colours)
         plot_aggregates(aggs, out_dir / "aggregates.png", baseline=baseline, colours=colours)
-        plot_profiles(aggs, out_dir / "profiles.png", colours=colours)
+        plot_profiles(aggs, out_dir / "profiles.png", baseline=baseline, colours=colours)
         plot_curves(records, out_dir / "curves.png", baseline=baseline, metric=metric, colours=colours)
     return rows
 
@@ -723,6 +729,22 @@ def shift_colours(labels: Iterable[str]) -> dict[str, object]:
     return out
 
 
+_ALGO_PALETTE = ["#1b7837", "#8c510a", "#7b3294", "#888888", "#01665e", "#bf812d"]  # no blue or red: those are shifts
+
+
+def line_colours(pairs: Iterable[tuple[str, str]], baseline: str | None,
+                 shift_cols: Mapping[str, object]) -> dict[tuple[str, str], object]:
+    """Colour of each (algorithm, shift) line: the shift's colour, except in an algorithm
+    comparison where every algorithm has one shift -- then one colour per algorithm (the
+    baseline black), since the shift does not tell the lines apart."""
+    pairs = sorted(set(pairs))
+    algos = sorted({a for a, _ in pairs}, key=lambda a: (a != baseline, a))
+    if baseline is not None and len(algos) == len(pairs):
+        col = {a: ("black" if a == baseline else _ALGO_PALETTE[(i - 1) % len(_ALGO_PALETTE)]) for i, a in enumerate(algos)}
+        return {(a, sh): col[a] for a, sh in pairs}
+    return {(a, sh): shift_cols[sh] for a, sh in pairs}
+
+
 def _shift_order(labels: Iterable[str]) -> list[str]:
     return sorted(set(labels), key=lambda s: (math.inf if shift_value(s) is None else shift_value(s), s))
 
@@ -745,6 +767,7 @@ def plot_intervals(rows: Sequence[Row], path: Path, *, baseline: str | None = No
     lines_all = sorted({(r.key.algorithm, r.key.preset, r.key.terminal_mode) for r in rows})
     style = {ln: (_MARKERS[i % len(_MARKERS)], _STYLES[(i // len(_MARKERS)) % len(_STYLES)]) for i, ln in enumerate(lines_all)}
     greys = ["#222222", "#888888", "#1b7837", "#8c510a", "#5aae61", "#bf812d"]  # no blue or red: those are shifts
+    algo_col = line_colours([(r.key.algorithm, r.key.shift) for r in rows], baseline, colours)
     for ax, task in zip(axes.flat, tasks):
         trows = [r for r in rows if r.key.task == task]
         if baseline is None:
@@ -764,7 +787,7 @@ def plot_intervals(rows: Sequence[Row], path: Path, *, baseline: str | None = No
             lo = np.array([r.mean[1] if math.isfinite(r.mean[1]) else r.mean[0] for r in lrows])
             hi = np.array([r.mean[2] if math.isfinite(r.mean[2]) else r.mean[0] for r in lrows])
             marker, ls = style[ln]
-            c = greys[lines_all.index(ln) % len(greys)]
+            c = greys[lines_all.index(ln) % len(greys)] if baseline is None else algo_col[(ln[0], lrows[0].key.shift)]
             label = None if baseline is not None else _tex(f"{ln[0]} · {ln[2]}")
             ax.errorbar(xs, m, yerr=[m - lo, hi - m], color=c, ls=ls if baseline is None else "none", lw=1.2,
                         capsize=2, elinewidth=0.9, label=label, zorder=2)
@@ -805,6 +828,7 @@ def plot_aggregates(aggs: Sequence[Aggregate], path: Path, *, baseline: str | No
     -- or per (scale, terminal mode) when algorithms are compared -- one panel per estimator."""
     plt = _plt()
     colours = colours or shift_colours([a.shift for a in aggs])
+    lcol = line_colours([(a.algorithm, a.shift) for a in aggs], baseline, colours)
     if baseline is None:
         groups = _agg_groups(aggs)
         label = lambda a: _tex(a.shift)  # noqa: E731
@@ -835,7 +859,7 @@ def plot_aggregates(aggs: Sequence[Aggregate], path: Path, *, baseline: str | No
                 if t is None:
                     continue
                 drawn += 1
-                ax.errorbar([t[0]], [yi], xerr=[[t[0] - t[1]], [t[2] - t[0]]], fmt="o", color=colours[a.shift],
+                ax.errorbar([t[0]], [yi], xerr=[[t[0] - t[1]], [t[2] - t[0]]], fmt="o", color=lcol[(a.algorithm, a.shift)],
                             capsize=3, ms=5)
             if c == 2 and not drawn:
                 ax.text(0.5, 0.5, "not defined on this scale\n(no expert score)", ha="center", va="center",
@@ -856,12 +880,17 @@ def plot_aggregates(aggs: Sequence[Aggregate], path: Path, *, baseline: str | No
     _save_fig(fig, path)
 
 
-def plot_profiles(aggs: Sequence[Aggregate], path: Path, *, colours: Mapping[str, object] | None = None) -> None:
+def plot_profiles(aggs: Sequence[Aggregate], path: Path, *, baseline: str | None = None,
+                  colours: Mapping[str, object] | None = None) -> None:
     """Performance profiles (fraction of runs with score > tau, averaged over tasks) with 95%
-    stratified-bootstrap bands: a panel per (scale, algorithm, preset, terminal mode), a line per shift."""
+    stratified-bootstrap bands: a panel per (scale, algorithm, preset, terminal mode) with a line
+    per shift, or with ``baseline`` a panel per (scale, preset, terminal mode) with a line per algorithm."""
     plt = _plt()
     colours = colours or shift_colours([a.shift for a in aggs])
-    groups = _agg_groups(aggs)
+    lcol = line_colours([(a.algorithm, a.shift) for a in aggs], baseline, colours)
+    groups: dict[tuple[str, str, str, str], list[Aggregate]] = defaultdict(list)
+    for a in aggs:
+        groups[(a.scale, a.algorithm if baseline is None else "", a.preset, a.terminal_mode)].append(a)
     n = len(groups)
     cols = min(4, n)
     nrows = math.ceil(n / cols)
@@ -869,19 +898,26 @@ def plot_profiles(aggs: Sequence[Aggregate], path: Path, *, colours: Mapping[str
     for ax, (gkey, grp) in zip(axes.flat, groups.items()):
         allv = np.concatenate([s for a in grp for s in a.strata])
         lo_v, hi_v = float(allv.min()), float(allv.max())
-        pad = 0.02 * (hi_v - lo_v or 1.0)
+        pad = 0.02 * (hi_v - lo_v) if hi_v > lo_v else max(1.0, 0.05 * abs(lo_v))  # all runs equal: a visible step
         taus = np.linspace(lo_v - pad, hi_v + pad, 101)
-        for a in sorted(grp, key=lambda a: (math.inf if shift_value(a.shift) is None else shift_value(a.shift), a.shift)):
+        ax.ticklabel_format(axis="x", useOffset=False)
+        if baseline is None:
+            grp = sorted(grp, key=lambda a: (math.inf if shift_value(a.shift) is None else shift_value(a.shift), a.shift))
+        else:
+            grp = sorted(grp, key=lambda a: (a.algorithm != baseline, a.algorithm, a.shift))
+        for a in grp:
             prof, lo, hi = stats.performance_profile(list(a.strata), taus, reps=500)
-            ax.plot(taus, prof, color=colours[a.shift], label=_tex(a.shift), lw=1.4)
-            ax.fill_between(taus, lo, hi, color=colours[a.shift], alpha=0.12, lw=0)
+            c = lcol[(a.algorithm, a.shift)]
+            ax.plot(taus, prof, color=c, label=_tex(a.shift if baseline is None else f"{a.algorithm} {a.shift}"), lw=1.4)
+            ax.fill_between(taus, lo, hi, color=c, alpha=0.12, lw=0)
         scale, algo, preset, mode = gkey
-        ax.set_title(_tex(f"{algo} · {mode} · {len(grp[0].tasks)} task(s)"))
+        ntasks = max(len(a.tasks) for a in grp)
+        ax.set_title(_tex(" · ".join(x for x in (algo, mode) if x) + f" · {ntasks} task{'s' if ntasks > 1 else ''}"))
         ax.set_xlabel(("return" if scale.endswith(" return") and scale != "MiniGrid return" else _tex(scale)) + " τ")
         ax.set_ylabel("fraction of runs > τ")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(title="shift", frameon=False)
+        ax.legend(title="shift" if baseline is None else None, frameon=False)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     fig.suptitle("Performance profiles (95% stratified-bootstrap bands)", fontsize=10)
@@ -928,6 +964,8 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
         return
     colours = colours or shift_colours([s for lines in by_group.values() for _, s in lines])
     algos = sorted({a for lines in by_group.values() for a, _ in lines})
+    lcol = line_colours([al for lines in by_group.values() for al in lines], baseline, colours)
+    per_algo = baseline is not None and len({al for lines in by_group.values() for al in lines}) == len(algos)
     n = len(by_group)
     cols = min(4, n)
     nrows = math.ceil(n / cols)
@@ -945,10 +983,10 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
                 m.append(t[0])
                 lo.append(t[1] if math.isfinite(t[1]) else t[0])
                 hi.append(t[2] if math.isfinite(t[2]) else t[0])
-            ls = _STYLES[algos.index(algo) % len(_STYLES)] if baseline is not None else "-"
+            ls = _STYLES[algos.index(algo) % len(_STYLES)] if baseline is not None and not per_algo else "-"
             label = _tex(f"b = {shift}" if baseline is None else f"{algo} {shift}")
-            ax.plot(steps, m, marker="o", ms=3, color=colours[shift], ls=ls, label=label, lw=1.3)
-            ax.fill_between(steps, lo, hi, color=colours[shift], alpha=0.08, lw=0)
+            ax.plot(steps, m, marker="o", ms=3, color=lcol[(algo, shift)], ls=ls, label=label, lw=1.3)
+            ax.fill_between(steps, lo, hi, color=lcol[(algo, shift)], alpha=0.08, lw=0)
             handles.setdefault(label, ax.lines[-1])
         title = " · ".join(group[:-2]) + f"\npreset {group[-2]} · {group[-1]}"
         ax.set_title(_tex(title.split("\n")[0]) + "\n" + _tex(title.split("\n")[1]), fontsize=8)

@@ -120,6 +120,12 @@ def min_attainable_p(n: int) -> float:
     return min(1.0, 2.0 / 2.0 ** n)
 
 
+def pairs_needed(cells: int, alpha: float = ALPHA) -> int:
+    """The fewest pairs with which one of ``cells`` Holm-adjusted sign-flip tests can reject:
+    the smallest n with ``2 / 2^n <= alpha / cells`` (and at least :data:`MIN_PAIRS`)."""
+    return max(MIN_PAIRS, math.ceil(math.log2(2.0 * max(1, cells) / alpha)))
+
+
 def holm(pvalues: Sequence[float] | np.ndarray) -> np.ndarray:
     """Holm's step-down adjusted p-values: ``p_(i)·(m - i + 1)``, made monotone, capped at 1.
 

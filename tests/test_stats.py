@@ -122,3 +122,11 @@ def test_probability_of_improvement_ci_brackets_point():
     point, lo, hi = stats.probability_of_improvement_ci([x], [y], reps=500)
     assert lo <= point <= hi
     assert 0.5 < point <= 1.0
+
+
+def test_pairs_needed_for_a_holm_verdict():
+    assert stats.pairs_needed(1) == 6  # 2/64 <= 0.05 < 2/32
+    assert stats.pairs_needed(12) == 9 and stats.pairs_needed(80) == 12
+    for m in (1, 8, 80):
+        n = stats.pairs_needed(m)
+        assert stats.min_attainable_p(n) <= stats.ALPHA / m < stats.min_attainable_p(n - 1)
