@@ -37,19 +37,32 @@ def _datasets_files() -> set[str]:
     return files or {p.relative_to(ROOT / "datasets").as_posix() for p in (ROOT / "datasets").rglob("*") if p.is_file()}
 
 
+def _package_folder(package: str) -> Path:
+    """Where setuptools takes ``package`` from: offshift._datasets[.x.y] -> datasets[/x/y]."""
+    assert package == DATA_PACKAGE or package.startswith(DATA_PACKAGE + ".")
+    return ROOT / SETUPTOOLS["package-dir"][DATA_PACKAGE] / Path(*package.split(".")[2:])
+
+
 def _matched_by_package_data() -> set[str]:
-    folder = ROOT / SETUPTOOLS["package-dir"][DATA_PACKAGE]
-    return {p.relative_to(folder).as_posix() for pattern in SETUPTOOLS["package-data"][DATA_PACKAGE]
-            for p in folder.glob(pattern) if p.is_file()}
+    """Files of datasets/ (relative to it) that some package-data pattern takes into the wheel."""
+    datasets = _package_folder(DATA_PACKAGE)
+    return {p.relative_to(datasets).as_posix()
+            for package, patterns in SETUPTOOLS["package-data"].items() if package.startswith(DATA_PACKAGE)
+            for pattern in patterns for p in _package_folder(package).glob(pattern) if p.is_file()}
 
 
 def test_version_is_the_packages():
     assert PYPROJECT["project"]["version"] == offshift.__version__
 
 
-def test_package_list_names_every_package_under_offshift():
+def test_package_list_names_every_package_and_importable_data_folder():
     found = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "offshift").rglob("__init__.py")}
-    assert set(SETUPTOOLS["packages"]) == found | {DATA_PACKAGE}
+    # a data folder whose path is a valid dotted name must be listed too (setuptools warns that
+    # shipping it unlisted is deprecated); 'behaviour-runs' is not a name, so plain data
+    folders = {Path(f).parent for f in _datasets_files()} - {Path(".")}
+    data = {".".join((*DATA_PACKAGE.split("."), *d.parts)) for d in folders if all(p.isidentifier() for p in d.parts)}
+    assert data >= {f"{DATA_PACKAGE}.data", f"{DATA_PACKAGE}.policies"}
+    assert set(SETUPTOOLS["packages"]) == found | {DATA_PACKAGE} | data
     assert SETUPTOOLS["package-dir"] == {DATA_PACKAGE: "datasets"}
 
 
@@ -139,10 +152,13 @@ def test_built_wheel_carries_modules_data_and_entry_point(tmp_path):
     shutil.copytree(ROOT / "offshift", src / "offshift", ignore=ignore)
     shutil.copytree(ROOT / "datasets", src / "datasets", ignore=ignore)
     out = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"), str(src)],
+        [sys.executable, "-m", "pip", "wheel", "-v", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"), str(src)],
         capture_output=True, text=True, timeout=300,
     )
     assert out.returncode == 0, out.stderr[-3000:]
+    log = out.stdout + out.stderr
+    assert "is absent from the `packages` configuration" not in log, log[-3000:]
+    assert "SetuptoolsDeprecationWarning" not in log, log[-3000:]
     (wheel,) = (tmp_path / "dist").glob("offshift-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "offshift").rglob("*.py")}
