@@ -86,7 +86,7 @@ def test_t_interval_coverage_on_skewed_scores_is_reported():
     assert float(out[0].split(": ")[1]) > 0.75
 
 
-@pytest.mark.parametrize("n", [5, 10, 15])
+@pytest.mark.parametrize("n", [5, 10, 12])
 def test_power_under_a_known_effect(n):
     """One real effect (1 s.d. of the paired differences) among 12 cells, the others null."""
     rng = np.random.default_rng(50 + n)

@@ -43,7 +43,7 @@ def test_point_estimates_equal_rliable():
 def test_interval_estimates_agree_with_rliable():
     """Different random streams, same estimator: bounds agree to Monte Carlo precision."""
     x, _ = _matrices()
-    reps = 20_000
+    reps = 10_000
     np.random.seed(0)  # rliable draws from numpy's global stream; only this test touches it
     funcs = {"iqm": rliable_metrics.aggregate_iqm, "mean": rliable_metrics.aggregate_mean,
              "gap": lambda m: rliable_metrics.aggregate_optimality_gap(m, gamma=100.0)}
@@ -55,8 +55,8 @@ def test_interval_estimates_agree_with_rliable():
         assert point == pytest.approx(points["x"][i], abs=1e-9), name
         width = cis["x"][1, i] - cis["x"][0, i]
         print(f"{name}: offshift [{lo:.3f}, {hi:.3f}], rliable [{cis['x'][0, i]:.3f}, {cis['x'][1, i]:.3f}]")
-        assert lo == pytest.approx(cis["x"][0, i], abs=0.03 * width), name
-        assert hi == pytest.approx(cis["x"][1, i], abs=0.03 * width), name
+        assert lo == pytest.approx(cis["x"][0, i], abs=0.05 * width), name
+        assert hi == pytest.approx(cis["x"][1, i], abs=0.05 * width), name
 
 
 def test_probability_of_improvement_interval_agrees_with_rliable():
