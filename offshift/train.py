@@ -598,7 +598,17 @@ class Trainer:
         self.metric_count = 0
 
     def _evaluate(self, pbar: Any) -> EvalResult:
-        result = self.eval_spec.run(agent_act_fn(self.agent), num_policies=self.agent.num_policies, device=self.device)
+        # An evaluation calls act() until the longest episode of *any* policy ends, so the act
+        # noise it draws (BCQ's candidates) depends on every member's episode lengths. Carried
+        # over, that would make member m's later scores depend on the other members: every
+        # evaluation starts from the act-noise state training left, and leaves it there.
+        gen = getattr(self.agent, "act_generator", None)
+        saved = gen.get_state() if isinstance(gen, torch.Generator) else None
+        try:
+            result = self.eval_spec.run(agent_act_fn(self.agent), num_policies=self.agent.num_policies, device=self.device)
+        finally:
+            if saved is not None:
+                gen.set_state(saved)
         for p, curve in enumerate(self.curves):
             point = EvalPoint(
                 step=self.step,

@@ -479,3 +479,24 @@ def test_resume_with_more_steps_extends_the_run_exactly(data, tmp_path):
     assert_same_tensors(agent_state(tmp_path / "ext", 40), agent_state(tmp_path / "full", 40))
     with pytest.raises(CheckpointError, match="past this run's --steps 30"):
         train(data, tmp_path / "ext", run_config(steps=30), resume=True)
+
+
+def test_evaluation_depends_on_the_parameters_not_on_earlier_evaluations(data, tmp_path):
+    """BCQ's act() draws its candidates from ``act_generator``, and an evaluation calls act() until
+    the longest episode of *any* policy ends. Were the draws carried over, member m's later scores
+    would depend on the other members' episode lengths (the b = 0 member of a plain and of an
+    absorbing sweep, bit-identical in training, scored differently from the second evaluation
+    on). Every evaluation starts from the act-noise state that training left."""
+    from offshift.algos import bcq
+
+    nets = dict(actor_hidden=(8,), critic_hidden=(8,), vae_hidden=(8,), num_sampled_actions=2, num_eval_actions=4)
+
+    def run(out, eval_every):
+        trainer = {"eval_every": eval_every, "checkpoint_every": 0, "log_every": 3}
+        config = dataclasses.replace(run_config(steps=6, trainer=trainer), algo="bcq", overrides=nets)
+        return train_offline(config, out, data=data, module=bcq, progress=False)
+
+    every, last = run(tmp_path / "every", 2), run(tmp_path / "last", 0)
+    assert [p.step for p in every[0].curve] == [2, 4, 6] and [p.step for p in last[0].curve] == [6]
+    assert every[0].final == last[0].final
+    assert_same_tensors(agent_state(tmp_path / "every", 6), agent_state(tmp_path / "last", 6))
