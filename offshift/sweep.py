@@ -392,7 +392,7 @@ def plan(spec: SweepSpec, results: str | os.PathLike[str], only: Mapping[str, Se
     index = Path(results) / "index"
     todo, skipped = [], 0
     groups: dict[str, list[dict[str, Any]]] = {}
-    found: dict[Path, set[str]] = {}
+    found: dict[Path, _Scan] = {}
     for single in select(spec, only):
         key = run_key(single)
         entry = _index_entry(index / f"{key}.idx")
@@ -403,8 +403,7 @@ def plan(spec: SweepSpec, results: str | os.PathLike[str], only: Mapping[str, Se
             if stale is not None:
                 stale.append(key)
             if damaged is not None:
-                damaged.extend(p for p in found.get(Path(results) / str(entry.get("record")) / "records" / ".damaged", ())
-                               if p not in damaged)
+                damaged.extend(p for scan in found.values() for p in scan.damaged if p not in damaged)
         single = {**single, "_key": key}
         if single["kind"] == "offline":
             g = config_hash({k: v for k, v in single.items() if k not in ("shift", "_key")})
@@ -432,7 +431,15 @@ def _index_status(path: Path) -> str | None:
     return None if entry is None else entry.get("status")
 
 
-def _record_done(results: Path, entry: Mapping[str, Any], cache: dict[Path, dict[int, str]]) -> bool:
+@dataclass
+class _Scan:
+    """The run records of one job folder: run key of each completed policy, files that do not load."""
+
+    done: dict[int, str] = field(default_factory=dict)
+    damaged: list[Path] = field(default_factory=list)
+
+
+def _record_done(results: Path, entry: Mapping[str, Any], cache: dict[Path, _Scan]) -> bool:
     """Does the job folder an index entry points to hold a valid, completed record of its policy?
 
     Entries name the folder and the policy index; newer ones also the record's own run key.
@@ -444,19 +451,16 @@ def _record_done(results: Path, entry: Mapping[str, Any], cache: dict[Path, dict
         return False
     folder = results / rel / "records"
     if folder not in cache:
-        done: dict[int, str] = {}
-        bad: list[Path] = []
+        scan = cache[folder] = _Scan()
         for f in sorted(folder.glob("*.json")) if folder.is_dir() else ():
             try:
                 rec = RunRecord.load(f)
             except RecordError:
-                bad.append(f)
+                scan.damaged.append(f)
                 continue
             if rec.status == "completed" and rec.final is not None:
-                done[rec.policy_index] = rec.run_key
-        cache[folder] = done
-        cache[folder / ".damaged"] = bad  # type: ignore[assignment]
-    have = cache[folder].get(policy)
+                scan.done[rec.policy_index] = rec.run_key
+    have = cache[folder].done.get(policy)
     return have is not None and entry.get("record_key", have) == have
 
 

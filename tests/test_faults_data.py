@@ -140,6 +140,11 @@ def test_minari_write_onto_a_real_small_tmpfs(tmp_path, capsys, monkeypatch):
         assert proc.returncode == 2, proc.stderr[-2000:]  # was 139 (a segfault) and ~30,000 lines
         assert len(proc.stderr.strip().splitlines()) == 1 and "not enough space" in proc.stderr
         assert not [p for p in small.rglob("*") if p.is_file() and p.name != "namespace_metadata.json"]
+        proc = subprocess.run([sys.executable, "-m", "offshift", "relabel", str(src), "--shift", "1", "--out",
+                               str(small / "d.hdf5")], capture_output=True, text=True, timeout=120)  # D4RL: HDF5's ENOSPC
+        assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+            f"offshift relabel: error: {small / 'd.hdf5'}: cannot write the file (no space left on the device)"]
+        assert not [p for p in small.rglob("*") if p.is_file() and p.name != "namespace_metadata.json"]
     finally:
         subprocess.run(["umount", str(small)], capture_output=True)
 

@@ -32,6 +32,7 @@ Layout (one flat file, N rows per array)::
 
 from __future__ import annotations
 
+import errno
 import os
 from pathlib import Path
 from typing import Any
@@ -271,7 +272,9 @@ def save_d4rl(
     except FileExistsError:
         raise DatasetError(f"{path}: file already exists (pass --force to replace it)") from None
     except OSError as exc:
-        reason = " ".join(str(exc.strerror or exc).split())[:300]  # HDF5's messages span lines
+        reason = " ".join(str(exc.strerror or exc).split())[:300]  # HDF5's messages span lines, bury the errno
+        if exc.errno == errno.ENOSPC or "errno = 28" in reason:
+            reason = "no space left on the device"
         raise DatasetError(f"{path}: cannot write the file ({reason})") from None
     return path
 
