@@ -47,7 +47,7 @@ import torch
 
 from offshift.algos.base import OnlineAgent
 from offshift.algos.registry import Spaces, algorithm_module, make_config
-from offshift.buffer import Buffer
+from offshift.buffer import Buffer, check_memory, memory_estimate
 from offshift.envs import check_algorithm_spaces, env_spaces, make_env
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.relabel import check_shift_args, shifted_rewards
@@ -103,6 +103,10 @@ class Collector:
     def make_buffer(self, agent: OnlineAgent, capacity: int, *, device: str | torch.device = "cpu", seed: int | None = None) -> Buffer:
         """A buffer shaped for this env and ``agent`` (reward columns, masks, action dtype)."""
         act_shape: tuple[int, ...] = () if self.spaces.discrete else (self.spaces.action_dim,)
+        check_memory(
+            memory_estimate(capacity, self.spaces.obs_shape, act_shape, num_rewards=agent.members, num_masks=agent.num_masks),
+            f"the replay buffer ({capacity:,} rows of '{self.env_id}')", device=device,
+        )
         return Buffer(
             capacity,
             self.spaces.obs_shape,

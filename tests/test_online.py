@@ -387,3 +387,10 @@ def test_a_budget_that_ends_inside_the_random_warm_up_is_refused(capsys):
     # TD3's paper preset acts at random for its first 25,000 steps (sfujim/TD3 start_timesteps)
     code, _, err = run_cli(["online", "--algo", "td3", "--env", "Hopper-v5", "--steps", "20000", "--out", "/nonexistent/x"], capsys)
     assert code == 2 and "td3.start_steps=25,000" in err and "20,000 env steps" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_replay_buffer_that_cannot_fit_in_memory_is_refused_before_allocating(capsys):
+    code, _, err = run_cli(["online", "--algo", "dqn", "--env", "MountainCar-v0", "--steps", "100",
+                            "--buffer-size", "100000000000", "--out", "/tmp/never-written"], capsys)
+    assert code == 2 and "the replay buffer (100,000,000,000 rows" in err and "GiB" in err
+    assert len(err.strip().splitlines()) == 1
