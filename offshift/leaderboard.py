@@ -35,6 +35,7 @@ from __future__ import annotations
 import csv
 import html
 import io
+import json
 import math
 import platform
 import re
@@ -50,7 +51,7 @@ import numpy as np
 from offshift import stats
 from offshift.atomic import atomic_path, write_text_atomic
 from offshift.errors import OffshiftError
-from offshift.records import RunRecord, code_version, now_iso
+from offshift.records import RunRecord, code_version, now_iso, record_files
 
 METRICS = ("eval", "train")
 TRAIN_WINDOW = 0.10
@@ -127,8 +128,43 @@ def task_name(rec: RunRecord) -> str:
     return rec.env_id
 
 
-def row_key(rec: RunRecord) -> RowKey:
-    return RowKey(task_name(rec), rec.algorithm, rec.preset or "-", rec.terminal_mode, shift_label(rec))
+SHIFT_FIELDS = frozenset({"shift", "shifts", "reward_shift"})
+"""Config fields that hold the shift: a row's shift column, never a variant of its algorithm."""
+
+Variants = Mapping[str, tuple[str, ...]]
+
+
+def variant_fields(records: Sequence[RunRecord]) -> dict[str, tuple[str, ...]]:
+    """Per algorithm, the ``algo_config`` fields whose values differ between its records.
+
+    Records of one algorithm made with different settings (an arm with
+    ``rnd_optimizer = "corrected"`` beside the release's RND) must never pool into one row:
+    :func:`row_key` names such a row's algorithm with those fields, e.g.
+    ``rnd[rnd_optimizer=corrected]``. Shift fields are the shift column and do not count.
+    """
+    names: dict[str, set[str]] = {}
+    for rec in records:
+        names.setdefault(rec.algorithm, set()).update(k for k in (rec.algo_config or {}) if k not in SHIFT_FIELDS)
+    values: dict[str, dict[str, set[str]]] = {a: {n: set() for n in ns} for a, ns in names.items()}
+    for rec in records:
+        cfg = rec.algo_config or {}
+        for n, seen in values[rec.algorithm].items():
+            seen.add(_variant_value(cfg.get(n)))
+    return {a: tuple(sorted(n for n, seen in vs.items() if len(seen) > 1)) for a, vs in values.items()}
+
+
+def _variant_value(value: object) -> str:
+    return value if isinstance(value, str) else json.dumps(value, sort_keys=True, separators=(",", ":"))
+
+
+def row_key(rec: RunRecord, variants: Variants | None = None) -> RowKey:
+    """The row a record belongs to; ``variants`` (:func:`variant_fields`) names its algorithm's settings."""
+    algorithm = rec.algorithm
+    fields = (variants or {}).get(rec.algorithm, ())
+    if fields:
+        cfg = rec.algo_config or {}
+        algorithm += "[" + ", ".join(f"{n}={_variant_value(cfg.get(n))}" for n in fields) + "]"
+    return RowKey(task_name(rec), algorithm, rec.preset or "-", rec.terminal_mode, shift_label(rec))
 
 
 # -- scores, recomputed and checked ---------------------------------------------------------
@@ -266,6 +302,7 @@ def _is_base_row(key: RowKey, baseline: str | None) -> bool:
 class _Cell:
     key: RowKey
     seeds: list[int] = field(default_factory=list)
+    sources: list[str] = field(default_factory=list)
     scores: list[float] = field(default_factory=list)
     raws: list[float] = field(default_factory=list)
     kinds: set[str] = field(default_factory=set)
@@ -285,16 +322,23 @@ def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS, base
         raise ValueError("sources must name every record")
     cells: dict[RowKey, _Cell] = {}
     skipped: list[RunRecord] = []
+    variants = variant_fields(records)
     for i, rec in enumerate(records):
         got = run_score(rec, metric=metric, source=None if sources is None else str(sources[i]))
         if got is None:
             skipped.append(rec)
             continue
-        key = row_key(rec)
+        key = row_key(rec, variants)
         cell = cells.setdefault(key, _Cell(key))
+        where = _where(rec, None if sources is None else str(sources[i]))
         if rec.seed in cell.seeds:
-            raise LeaderboardError(f"row {key}: seed {rec.seed} appears in more than one run record")
+            earlier = cell.sources[cell.seeds.index(rec.seed)]
+            raise LeaderboardError(
+                f"{where}: seed {rec.seed} of row ({key.task}, {key.algorithm}, preset {key.preset}, "
+                f"{key.terminal_mode}, shift {key.shift}) is also in {earlier}; one record per seed and row"
+            )
         cell.seeds.append(rec.seed)
+        cell.sources.append(where)
         cell.scores.append(got[0])
         cell.raws.append(got[2])
         cell.kinds.add(got[1])
@@ -946,6 +990,7 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
     by_group: dict[tuple[str, ...], dict[tuple[str, str], list[list[tuple[int, float]]]]] = defaultdict(lambda: defaultdict(list))
     online: dict[tuple[str, ...], bool] = {}
     scale_of: dict[tuple[str, ...], str] = {}
+    variants = variant_fields(records)
     for rec in records:
         if rec.status != "completed":
             continue
@@ -955,7 +1000,7 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
             pts = [(p.step, _score_of_point(p, rec)) for p in rec.curve]
         if not pts:
             continue
-        k = row_key(rec)
+        k = row_key(rec, variants)
         g = compare_group(k, baseline)
         by_group[g][(k.algorithm, k.shift)].append(pts)
         online[g] = online.get(g, True) and rec.kind == "online"
@@ -1135,10 +1180,5 @@ def check(records: Sequence[RunRecord], ref_dir: str | Path, *, exact: bool = Fa
 def load_with_sources(paths: Sequence[str | Path]) -> tuple[list[RunRecord], list[str]]:
     """Every ``*.json`` run record under the given files or folders (as :func:`offshift.records.load_records`),
     with the file each came from, for error messages."""
-    files: list[Path] = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            files.extend(sorted(q for q in p.rglob("*.json") if not q.name.startswith(".")))
-        else:
-            files.append(p)
+    files = record_files(paths)
     return [RunRecord.load(f) for f in files], [str(f) for f in files]

@@ -343,15 +343,20 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def load_records(paths: Sequence[str | os.PathLike[str]]) -> list[RunRecord]:
-    """Every ``*.json`` run record under the given files or folders (recursively), sorted by path."""
+def record_files(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """The given files, and every ``*.json`` under the given folders (recursively, sorted, no hidden files)."""
     files: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
             files.extend(sorted(q for q in p.rglob("*.json") if not q.name.startswith(".")))
         else:
             files.append(p)
-    return [RunRecord.load(f) for f in files]
+    return files
+
+
+def load_records(paths: Sequence[str | os.PathLike[str]]) -> list[RunRecord]:
+    """Every ``*.json`` run record under the given files or folders (recursively), sorted by path."""
+    return [RunRecord.load(f) for f in record_files(paths)]
 
 
 # -- hashing ----------------------------------------------------------------------------

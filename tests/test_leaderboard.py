@@ -352,3 +352,34 @@ def test_decimals_follow_the_scale_of_the_table():
     assert _decimals([0.006, 0.0]) == 3 and _decimals([0.0, float("nan")]) == 1
     assert _fmt_ci((0.964, 0.951, 0.975), 2) == "0.96 [0.95, 0.97]"
     assert _fmt_ci((1.0, float("nan"), float("nan")), 2) == "1.00"
+
+
+def test_records_of_one_algorithm_with_different_settings_never_pool_into_one_row():
+    """Two arms of one algorithm (the release's RND and the corrected optimizer) are two rows,
+    each named by the setting that differs; a setting shared by every record names nothing."""
+    import dataclasses
+
+    def arm(optimizer, vals):
+        return [dataclasses.replace(r, algorithm="rnd", run_key=r.run_key + optimizer,
+                                    algo_config={"rnd_optimizer": optimizer, "rnd_out": 128, "shift": r.shift})
+                for r in sweep(vals)]
+
+    rows, _ = build_rows(arm("release", {0.0: [1, 2, 3], -1.0: [4, 5, 6]}) + arm("corrected", {0.0: [7, 8, 9]}))
+    names = sorted({(r.key.algorithm, r.key.shift) for r in rows})
+    assert names == [("rnd[rnd_optimizer=corrected]", "0"), ("rnd[rnd_optimizer=release]", "-1"),
+                     ("rnd[rnd_optimizer=release]", "0")]
+    by = {(r.key.algorithm, r.key.shift): r for r in rows}
+    assert by[("rnd[rnd_optimizer=release]", "0")].seeds == (0, 1, 2)  # not six seeds from two arms
+    rows, _ = build_rows(arm("release", {0.0: [1, 2, 3]}))
+    assert {r.key.algorithm for r in rows} == {"rnd"}
+
+
+def test_a_seed_recorded_twice_names_both_files(tmp_path, capsys):
+    a, b = rec(0.0, 3, 10), rec(0.0, 3, 11)
+    b = type(b).from_dict({**b.to_dict(), "run_key": "other"})
+    folder = save_all(tmp_path / "res", [a, b])
+    capsys.readouterr()
+    code = main(["leaderboard", str(folder), "--out", str(tmp_path / "lb")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "RowKey(" not in err
+    assert f"{a.run_key}.json" in err and "other.json" in err and "seed 3" in err
