@@ -51,6 +51,7 @@ import numpy as np
 from offshift import stats
 from offshift.atomic import atomic_path, write_text_atomic
 from offshift.errors import OffshiftError
+from offshift.atomic import check_writable
 from offshift.records import RunRecord, code_version, now_iso, record_files
 
 METRICS = ("eval", "train")
@@ -705,8 +706,8 @@ def write_leaderboard(
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise LeaderboardError(f"{out_dir}: not a folder (--out names the folder to write the leaderboard in)")
+    check_writable(out_dir, "leaderboard folder")  # a read-only or full disk: one line before any file is replaced
     aggs = build_aggregates(rows, reps=reps, baseline=baseline)
-    out_dir.mkdir(parents=True, exist_ok=True)
     commits = sorted({(r.code.commit or "unknown")[:12] + ("+dirty" if r.code.dirty else "") for r in records if r.code})
     seeds = sorted({r.seed for r in records})
     cv = code_version()

@@ -383,3 +383,26 @@ def test_a_seed_recorded_twice_names_both_files(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "RowKey(" not in err
     assert f"{a.run_key}.json" in err and "other.json" in err and "seed 3" in err
+
+
+def test_an_unwritable_leaderboard_folder_is_one_line_and_leaves_the_old_files(tmp_path, capsys, monkeypatch):
+    import errno
+
+    from cli_helpers import assert_one_line_error, run_cli
+
+    folder = save_all(tmp_path / "r", sweep({0.0: [1, 2], 8.0: [2, 3]}))
+    out = tmp_path / "lb"
+    out.mkdir()
+    (out / "leaderboard.md").write_text("old")
+    real_open = open
+
+    def read_only(path, mode="r", *a, **kw):  # what a read-only filesystem answers (root ignores chmod)
+        if "w" in mode and str(path).startswith(str(out)):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real_open(path, mode, *a, **kw)
+
+    monkeypatch.setattr("builtins.open", read_only)
+    code, _, err = run_cli(["leaderboard", str(folder), "--out", str(out), "--no-plots"], capsys)
+    monkeypatch.undo()
+    assert_one_line_error(code, err, "leaderboard", "Read-only file system")
+    assert (out / "leaderboard.md").read_text() == "old"
