@@ -69,7 +69,7 @@ HIDDEN = {  # what each preset means, for the d3rlpy configs and the FLOP count
     ("bcq", "paper"): dict(actor=[400, 300], critic=[400, 300], vae=[750, 750]),
     ("bcq", "small"): dict(actor=[64, 64], critic=[64, 64], vae=[128, 128]),
     ("cql", "paper"): dict(actor=[256, 256, 256], critic=[256, 256, 256]),
-    ("cql", "small"): dict(actor=[64, 64], critic=[64, 64]),
+    ("cql", "small"): dict(actor=[64, 64, 64], critic=[64, 64, 64]),
 }
 
 
@@ -79,7 +79,7 @@ def offshift_config(algo: str, preset: str, compile: bool):
     mod = {"bcq": bcq, "cql": cql}[algo]
     extra: dict[str, Any] = {"compile": compile}
     if algo == "cql":
-        extra["policy_eval_start"] = 0
+        extra.update(policy_eval_start=0, policy_eval_fraction=None)  # time the full update, not the BC warm-up
     cfg = mod.Config(**{**mod.PRESETS[preset], **extra})
     h = HIDDEN[(algo, preset)]
     assert list(cfg.actor_hidden) == h["actor"] and list(cfg.critic_hidden) == h["critic"], (cfg, h)
