@@ -49,17 +49,6 @@ MINIGRID_INSTALL_HINT = "pip install 'offshift[minigrid]'"
 SMALL_FOUR_ROOMS = {"MiniGrid-FourRooms-7x7-v0": 7, "MiniGrid-FourRooms-9x9-v0": 9}
 """Four-room mazes at the paper's reduced sizes (id -> grid size, walls included)."""
 
-PAPER_ENVS: dict[str, tuple[str, ...]] = {
-    "continuous": ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Humanoid-v5"),
-    "discrete": (
-        "MountainCar-v0",
-        "MiniGrid-Empty-Random-6x6-v0",
-        "MiniGrid-MultiRoom-N2-S4-v0",
-        "MiniGrid-FourRooms-7x7-v0",
-        "MiniGrid-FourRooms-9x9-v0",
-    ),
-}
-
 # Channel maxima of MiniGrid's cell encoding (minigrid.core.constants): OBJECT_TO_IDX goes
 # up to 'agent' = 10, COLOR_TO_IDX up to 'grey' = 5, STATE_TO_IDX up to 'locked' = 2.
 _MINIGRID_CHANNEL_MAX = np.array([10.0, 5.0, 2.0], dtype=np.float32)

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence, Union
+from typing import Any, Callable, Mapping, Union
 
 import numpy as np
 import torch
@@ -327,10 +327,3 @@ def agent_act_fn(agent: Any) -> ActFn:
 
     return act
 
-
-def summarize(result: EvalResult) -> Sequence[dict[str, Any]]:
-    """One row per policy: mean/std raw return and normalized score (what progress bars and logs show)."""
-    return [
-        {"policy": p, "mean_return": m, "std_return": s, "normalized_score": z}
-        for p, (m, s, z) in enumerate(zip(result.mean_returns, result.std_returns, result.normalized_scores))
-    ]

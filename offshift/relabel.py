@@ -21,7 +21,7 @@ in both modes.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -29,7 +29,6 @@ from offshift import __version__
 from offshift.data.transitions import Transitions
 from offshift.errors import ConfigError
 
-TerminalMode = Literal["plain", "absorbing"]
 TERMINAL_MODES: tuple[str, ...] = ("plain", "absorbing")
 
 

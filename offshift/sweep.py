@@ -49,7 +49,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from offshift.atomic import write_json_atomic, write_text_atomic
 from offshift.errors import ConfigError, OffshiftError
@@ -646,7 +646,7 @@ def _batch_size(algo: str, preset: str, overrides: Mapping[str, Any]) -> int:
 
 
 # -- executors --------------------------------------------------------------------------
-def threads_per_worker(workers: int, threads: int | None = None) -> int:
+def threads_per_worker(threads: int | None = None) -> int:
     """Torch threads per job: ``threads`` when given, else 1.
 
     One thread is the default because the offline and online nets here are small: measured
@@ -696,7 +696,7 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
               command: str | None = None,
               on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Run jobs in ``workers`` local processes (in this process when ``workers == 1``)."""
-    threads = threads_per_worker(workers, threads)
+    threads = threads_per_worker(threads)
     out: list[dict[str, Any]] = []
     if workers <= 1:
         for job in jobs:
@@ -833,7 +833,7 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
         if executor == "local":
             res = run_local(jobs, results, workers=workers, threads=threads, command=command, on_result=on_result)
         elif executor == "ray":
-            res = run_ray(jobs, results, address=address, threads=threads_per_worker(workers, threads), command=command,
+            res = run_ray(jobs, results, address=address, threads=threads_per_worker(threads), command=command,
                           on_result=on_result)
         else:
             raise ConfigError(f"executor must be 'local' or 'ray', got '{executor}'")
@@ -914,7 +914,3 @@ def check_inputs(spec: SweepSpec, jobs: Sequence[Job], spec_path: str | os.PathL
                 except ConfigError as exc:
                     raise ConfigError(f"{spec_path}: arms: {exc}") from None
 
-
-def iter_index(results: str | os.PathLike[str]) -> Iterable[tuple[str, Mapping[str, Any]]]:
-    for f in sorted((Path(results) / "index").glob("*.idx")):
-        yield f.stem, json.loads(f.read_text())

@@ -376,10 +376,6 @@ class DatasetCard:
         return None if policy == "random" else self.resolve(policy)
 
     @property
-    def policy_path(self) -> Path | None:
-        return self.policy_path_of(self.policy)
-
-    @property
     def shipped_path(self) -> Path | None:
         return None if self.shipped is None else self.resolve(self.shipped)
 
