@@ -273,10 +273,20 @@ def load_checkpoint(path: Path, *, key: str, device: torch.device) -> dict[str, 
                 "containers; offshift never unpickles a checkpoint, and its own checkpoints never need it"
             ) from None
         raise DamagedCheckpoint(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {_last_line(exc)})") from None
+    except (OSError, MemoryError) as exc:
+        # The file may be fine: the disk, the permissions or the memory failed. Never set such a
+        # checkpoint aside as damaged (a later resume would then start over).
+        raise CheckpointError(f"{path}: cannot read the checkpoint now ({type(exc).__name__}: {_first_line(exc)}); "
+                              "it is left as it is: fix the cause and --resume again") from None
     except Exception as exc:  # noqa: BLE001 - a truncated zip, EOF, a bad magic number: many types
+        if isinstance(exc, RuntimeError) and "out of memory" in str(exc).lower():  # CUDA OOM
+            raise CheckpointError(f"{path}: out of memory while loading the checkpoint; it is left as it is") from None
         raise DamagedCheckpoint(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {_first_line(exc)})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise DamagedCheckpoint(f"{path}: not an offshift checkpoint (format {CHECKPOINT_FORMAT})")
+    if not isinstance(state, dict) or "format" not in state:
+        raise DamagedCheckpoint(f"{path}: not an offshift checkpoint (no format field)")
+    if state["format"] != CHECKPOINT_FORMAT:  # written by another offshift version: readable, not ours to discard
+        raise CheckpointError(f"{path}: checkpoint format {state['format']!r}, this offshift reads {CHECKPOINT_FORMAT}; "
+                              "resume it with the offshift version that wrote it")
     if state.get("key") != key:
         raise CheckpointError(
             f"{path}: checkpoint belongs to another configuration (config hash {state.get('key')}, "
@@ -415,6 +425,13 @@ class Trainer:
         cfg = self.config
         check_writable(self.out_dir, "run folder (--out)")  # read-only or full: one line before any file
         existing = list_checkpoints(self.out_dir)
+        set_aside = sorted(checkpoint_dir(self.out_dir).glob("*.damaged")) if resume else []
+        if resume and set_aside and not existing:
+            # every checkpoint was set aside earlier: a fresh start would empty the logs of the run
+            raise CheckpointError(
+                f"{checkpoint_dir(self.out_dir)}: no usable checkpoint, only {len(set_aside)} set aside as *.damaged "
+                f"({set_aside[-1].name}, ...); inspect them, then delete them (or choose another --out) to start afresh"
+            )
         if existing and not resume:
             raise ConfigError(
                 f"{self.out_dir} already holds a run (checkpoints up to step {existing[-1][0]}); "

@@ -84,6 +84,45 @@ def test_no_readable_checkpoint_is_one_line_with_a_hint(pendulum_file, tmp_path,
     assert "another --out" in err
 
 
+def test_after_every_checkpoint_was_set_aside_a_resume_does_not_start_over(pendulum_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert run_cli(train_args(pendulum_file, out), capsys)[0] == 0
+    for p in (out / "checkpoints").glob("step_*.pt"):
+        p.write_bytes(b"garbage")
+    run_cli([*train_args(pendulum_file, out, steps=8), "--resume"], capsys)  # sets them aside
+    log = (out / "log.csv").read_text()
+    code, _, err = run_cli([*train_args(pendulum_file, out, steps=8), "--resume"], capsys)
+    assert_one_line_error(code, err, "train", "no usable checkpoint, only 2 set aside as *.damaged")
+    assert (out / "log.csv").read_text() == log  # the logs of the run are not emptied by a fresh start
+
+
+def test_a_checkpoint_that_cannot_be_read_now_is_not_set_aside(pendulum_file, tmp_path, capsys, monkeypatch):
+    """An I/O error or a full memory says nothing about the file: it stays a checkpoint."""
+    out = tmp_path / "out"
+    assert run_cli(train_args(pendulum_file, out), capsys)[0] == 0
+    latest = sorted((out / "checkpoints").glob("step_*.pt"))[-1]
+
+    def failing_load(path, *a, **kw):
+        raise OSError(errno.EIO, "Input/output error", str(path))
+
+    monkeypatch.setattr(torch, "load", failing_load)
+    code, _, err = run_cli([*train_args(pendulum_file, out, steps=8), "--resume"], capsys)
+    assert_one_line_error(code, err, "train", "cannot read the checkpoint now")
+    assert latest.exists() and not list((out / "checkpoints").glob("*.damaged"))
+
+
+def test_a_checkpoint_of_another_format_is_not_set_aside(pendulum_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert run_cli(train_args(pendulum_file, out), capsys)[0] == 0
+    latest = sorted((out / "checkpoints").glob("step_*.pt"))[-1]
+    blob = io.BytesIO()
+    torch.save({"format": 999, "key": "x"}, blob)
+    latest.write_bytes(blob.getvalue())
+    code, _, err = run_cli([*train_args(pendulum_file, out, steps=8), "--resume"], capsys)
+    assert_one_line_error(code, err, "train", "checkpoint format 999")
+    assert latest.exists() and not list((out / "checkpoints").glob("*.damaged"))
+
+
 def test_unsafe_checkpoint_is_refused_without_torchs_advice(pendulum_file, tmp_path, capsys):
     out = tmp_path / "out"
     assert run_cli(train_args(pendulum_file, out), capsys)[0] == 0
