@@ -558,8 +558,8 @@ def _stats_paragraph(rows: Sequence[Row], baseline: str | None) -> str:
     compared = sum(r.paired is not None for r in rows)
     if compared:
         need = stats.pairs_needed(compared)
-        floor += (f" With the {compared} compared cells of this leaderboard, a verdict needs at least {need} seed pairs "
-                  f"in a cell (2/2^n <= {stats.ALPHA}/{compared}).")
+        floor += (f" With all {compared} compared cells of this leaderboard judged, a verdict needs at least {need} seed "
+                  f"pairs in a cell (2/2^n <= {stats.ALPHA}/{compared}; fewer judged cells need fewer).")
     return (
         f"**Verdicts** ({len(judged)} judged cells): {counts['better']} better, {counts['worse']} worse, "
         f"{counts['no difference shown']} no difference shown; {counts[f'not judged: n < {stats.MIN_PAIRS}']} not judged "
