@@ -813,6 +813,7 @@ def plot_intervals(rows: Sequence[Row], path: Path, *, baseline: str | None = No
     style = {ln: (_MARKERS[i % len(_MARKERS)], _STYLES[(i // len(_MARKERS)) % len(_STYLES)]) for i, ln in enumerate(lines_all)}
     greys = ["#222222", "#888888", "#1b7837", "#8c510a", "#5aae61", "#bf812d"]  # no blue or red: those are shifts
     algo_col = line_colours([(r.key.algorithm, r.key.shift) for r in rows], baseline, colours)
+    legend_labels: set[str] = set()
     for ax, task in zip(axes.flat, tasks):
         trows = [r for r in rows if r.key.task == task]
         if baseline is None:
@@ -850,8 +851,11 @@ def plot_intervals(rows: Sequence[Row], path: Path, *, baseline: str | None = No
         ax.set_ylabel(("normalized score" if trows[0].metric == "normalized" else "return") + " (mean, 95% t CI)")
         ax.set_title(_tex(task))
         ax.grid(axis="y", alpha=0.3)
-        if ax is axes.flat[0]:
-            ax.legend(loc="best", frameon=False)
+        # a legend wherever a panel has a line no earlier legend named (one algorithm on some tasks only)
+        labels = set(ax.get_legend_handles_labels()[1])
+        if not labels <= legend_labels:
+            ax.legend(loc="best", frameon=False, fontsize=8)
+            legend_labels |= labels
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     fig.suptitle("Final score per task and shift (dashed: the line's b = 0 mean)" if baseline is None else
