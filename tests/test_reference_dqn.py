@@ -73,13 +73,14 @@ def assert_same(ref: nn.Module, vectorized, what: str) -> None:
 class ReleaseDQNRND:
     """dqn_rnd.py DQN_RND / RND.py RND, reduced to what one update and one insert do."""
 
-    def __init__(self, agent, *, rnd: bool, corrected: bool, sample_bonus_on_next: bool):
+    def __init__(self, agent, *, rnd: bool, corrected: bool, sample_bonus_on_next: bool, on_next: bool = False):
         self.model = QNet(OBS, ACTS, 64).double()
         copy_into(self.model, agent.q)
         self.target_model = copy.deepcopy(self.model)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=0.001)
         self.rnd = rnd
         self.corrected, self.sample_bonus_on_next = corrected, sample_bonus_on_next
+        self.on_next = on_next or sample_bonus_on_next  # the variant: RND scores and learns s', not s
         if rnd:
             self.rnd_target = NN(OBS, 8, 32).double()
             self.rnd_model = NN(OBS, 8, 32).double()
@@ -105,9 +106,7 @@ class ReleaseDQNRND:
                 with torch.no_grad():
                     err = torch.pow(self.rnd_model(S1) - self.rnd_target(S1), 2).sum(-1)
                 R1 = R1 + err.clamp(0.0, 1.0)
-                Ri = self.get_reward(S1)
-            else:
-                Ri = self.get_reward(S0)
+            Ri = self.get_reward(S1 if self.on_next else S0)
             Ri.sum().backward()  # RND.update: no zero_grad in the release
             self.rnd_optimizer.step()
         target_q = R1.squeeze() + GAMMA * self.target_model(S1).max(dim=1)[0].detach() * (1 - D1)
@@ -128,7 +127,7 @@ def make_pair(name: str, **kw):
             net.double()  # parameters converted in place: the optimizers keep them
     ref = ReleaseDQNRND(
         agent, rnd=name == "rnd", corrected=kw.get("rnd_optimizer") == "corrected",
-        sample_bonus_on_next=kw.get("rnd_bonus_timing") == "sample",
+        sample_bonus_on_next=kw.get("rnd_bonus_timing") == "sample", on_next=kw.get("rnd_input") == "next",
     )
     return agent, ref
 
@@ -144,7 +143,8 @@ def minibatch(step: int, g: torch.Generator, agent, ref, *, shift: float):
         # the bonus of each row as the collector would have stored it (same predictor for all
         # rows here: the point is that offshift and the release compute the same number)
         ours = torch.tensor([agent.insert_bonus(o, o2) for o, o2 in zip(obs, next_obs)], dtype=torch.float64)
-        theirs = torch.tensor([ref.insert_bonus(o) for o in obs], dtype=torch.float64)
+        theirs = torch.tensor([ref.insert_bonus(o2 if ref.on_next else o) for o, o2 in zip(obs, next_obs)],
+                              dtype=torch.float64)
         torch.testing.assert_close(ours, theirs, rtol=0, atol=1e-6)
         rewards = rewards + theirs
     return obs, actions, rewards, next_obs, terms
@@ -157,8 +157,9 @@ def minibatch(step: int, g: torch.Generator, agent, ref, *, shift: float):
         ("rnd", dict(shift=-1.0)),  # the release: insert-time bonus on s, accumulated gradients
         ("rnd", dict(shift=-1.5, rnd_optimizer="corrected")),
         ("rnd", dict(rnd_bonus_timing="sample", rnd_input="next", rnd_optimizer="corrected")),
+        ("rnd", dict(rnd_input="next")),  # insert-time bonus on s'
     ],
-    ids=["dqn-0.5", "rnd-release", "rnd-corrected", "rnd-sample-next"],
+    ids=["dqn-0.5", "rnd-release", "rnd-corrected", "rnd-sample-next", "rnd-insert-next"],
 )
 def test_updates_match_the_release_structure(name, kw):
     agent, ref = make_pair(name, **kw)

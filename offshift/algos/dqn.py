@@ -303,8 +303,9 @@ class DQNAgent:
         with torch.no_grad():
             return self.rnd_error(states).clamp(0.0, self.config.rnd_bonus_clip)
 
-    def _rnd_states(self, batch: Batch) -> torch.Tensor:
-        return batch.next_observations if self.config.rnd_input == "next" else batch.observations
+    def _rnd_input(self, observations: torch.Tensor, next_observations: torch.Tensor) -> torch.Tensor:
+        """The states RND scores and learns: s (the release) or s' (``rnd_input="next"``)."""
+        return next_observations if self.config.rnd_input == "next" else observations
 
     @torch.no_grad()
     def insert_bonus(self, observation: torch.Tensor, next_observation: torch.Tensor) -> float:
@@ -315,7 +316,7 @@ class DQNAgent:
         """
         if not (self.config.rnd and self.config.rnd_bonus_timing == "insert"):
             return 0.0
-        state = next_observation if self.config.rnd_input == "next" else observation
+        state = self._rnd_input(observation, next_observation)
         assert self.rnd_predictor is not None
         like = self.rnd_predictor.layers[0].weight
         return float(self.bonus(state.reshape(1, -1).to(like.device, like.dtype))[0])
@@ -336,7 +337,7 @@ class DQNAgent:
         metrics: dict[str, torch.Tensor] = {}
         bonus = rnd_loss = None
         if cfg.rnd:
-            err = self.rnd_error(self._rnd_states(batch))  # [B], before this step's predictor update
+            err = self.rnd_error(self._rnd_input(batch.observations, batch.next_observations))  # [B], before this update
             batch_bonus = err.detach().clamp(0.0, cfg.rnd_bonus_clip)
             metrics["bonus"] = batch_bonus.mean()  # what the predictor would pay these rows now
             if cfg.rnd_bonus_timing == "sample":
