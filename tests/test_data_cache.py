@@ -10,7 +10,8 @@ import warnings
 import h5py
 import pytest
 
-import offshift.data.minari_io as mio
+import offshift.data.minari_arrow as minari_arrow
+import offshift.data.minari_read as minari_read
 from _data_helpers import make_minari
 from offshift.data.minari_io import cache_file, load_minari, load_minari_folder, save_minari
 
@@ -18,7 +19,7 @@ ARRAYS = ("observations", "actions", "rewards", "next_observations", "terminatio
 
 
 def _age(folder, seconds=60):
-    """Backdate every file under ``folder``: a dataset written a while ago (see mio._RACY_NS)."""
+    """Backdate every file under ``folder``: a dataset written a while ago (see minari_cache._RACY_NS)."""
     t = time.time_ns() - seconds * 10**9
     for dirpath, _, names in os.walk(folder):
         for name in names:
@@ -58,14 +59,14 @@ def _assert_identical(a, b):
 def episode_reads(monkeypatch):
     """Counts episode-by-episode reads (0 new reads: the load came from a cache)."""
     calls = {"n": 0}
-    for name in ("_read_hdf5_episodes", "_read_arrow_episodes"):
-        real = getattr(mio, name)
+    for module, name in ((minari_read, "_read_hdf5_episodes"), (minari_arrow, "read_episodes")):
+        real = getattr(module, name)
 
         def spy(*a, _real=real, **kw):
             calls["n"] += 1
             return _real(*a, **kw)
 
-        monkeypatch.setattr(mio, name, spy)
+        monkeypatch.setattr(module, name, spy)
     return calls
 
 

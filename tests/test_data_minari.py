@@ -186,7 +186,7 @@ def test_existing_id_refused_unless_force(minari_root):
 
 
 def test_failed_write_leaves_nothing(minari_root, monkeypatch):
-    import offshift.data.minari_io as mio
+    import offshift.data.minari_write as minari_write
 
     make_minari("tests/fail-src-v0", "hdf5")
     data = load_minari("tests/fail-src-v0")
@@ -194,7 +194,7 @@ def test_failed_write_leaves_nothing(minari_root, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(mio, "_write_metadata", boom)
+    monkeypatch.setattr(minari_write, "_write_metadata", boom)
     with pytest.raises(RuntimeError):
         save_minari(data, "newns/failed-v0")
     assert not (minari_root / "newns").exists()
@@ -331,9 +331,9 @@ def test_flat_index_checks_content_when_mtime_differs(minari_root):
     raw[pos] = ord("T")
     main.write_bytes(bytes(raw))
     os.utime(main, ns=(st.st_atime_ns, st.st_mtime_ns + 2 * 10**9))
-    import offshift.data.minari_io as mio
+    from offshift.data.minari_cache import read_flat_index
 
-    assert mio._read_flat_index(data, a.num_episodes) is None  # stale: read the episodes instead
+    assert read_flat_index(data, a.num_episodes) is None  # stale: read the episodes instead
     assert (data / FLAT_FILE).is_file()
 
 

@@ -7,7 +7,7 @@ A card ``datasets/<name>.toml`` describes one of three kinds of data.
 
     dataset_id = "offshift/hopper-random-v0"   # Minari id it is built into
     env_id = "Hopper-v5"                        # gymnasium id
-    policy = "random"                           # or "policies/hopper-expert.npz" (format: offshift.data.generate)
+    policy = "random"                           # or "policies/hopper-expert.npz" (format: offshift.data.npz_actor)
     action_noise = 0.0                          # Gaussian std added to the policy's actions (clipped);
                                                 # for Discrete actions: probability of a uniform random action
     random_action_prob = 0.0                    # probability of a uniformly random action instead (BCQ's imperfect)
@@ -38,7 +38,7 @@ with its own ``policy``, ``action_noise``, ``random_action_prob``, ``transitions
 ``[segments.policy_info]``. Segments are generated one after the other; each ends with its
 own cut (truncated) episode, so no episode spans two segments. The top-level
 ``transitions`` is optional and, if given, must equal the sum. Seeds: see
-:mod:`offshift.data.generate`.
+:mod:`offshift.collect.rollout`.
 
 **The replay buffer of a training run** (``medium-replay``)::
 
@@ -50,7 +50,7 @@ own cut (truncated) episode, so no episode spans two segments. The top-level
                                                 # episodes (chronological order), the last one cut to fit N
 
 No ``policy``/``action_noise``/``segments``; ``observation_dtype``/``reward_dtype`` must be
-float32 (what the buffer holds). See :func:`offshift.data.generate.replay_transitions`.
+float32 (what the buffer holds). See :func:`offshift.collect.replay.replay_transitions`.
 
 Relative paths (``policy``, ``shipped``, ``run_checkpoint``) are relative to the card's folder.
 Unknown keys are errors at every level (a typo must not silently change a dataset).
@@ -275,7 +275,7 @@ class DatasetCard:
     """The card file."""
 
     def __post_init__(self) -> None:
-        from offshift.data.minari_io import check_dataset_id
+        from offshift.data.minari_layout import check_dataset_id  # here: `import offshift.data.cards` stays numpy-free
 
         where = _where(self.path, self.name)
         try:

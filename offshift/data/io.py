@@ -45,7 +45,7 @@ class Resolved:
 def resolve(source: str) -> Resolved:
     """Decide what ``source`` names (see the module docstring); raises :class:`DatasetError`."""
     from offshift.data.cards import find_card
-    from offshift.data.minari_io import data_path_of, is_dataset_id, minari_root
+    from offshift.data.minari_layout import data_path_of, is_dataset_id, minari_root
 
     text = os.fspath(source)
     path = Path(text).expanduser()
@@ -86,7 +86,7 @@ def resolve(source: str) -> Resolved:
 def load(source: str | os.PathLike[str], *, allow_nonfinite: bool = False) -> Transitions:
     """Load any supported source as :class:`Transitions` (see the module docstring)."""
     from offshift.data.d4rl_io import load_d4rl
-    from offshift.data.minari_io import load_minari, load_minari_folder
+    from offshift.data.minari_read import load_minari, load_minari_folder
 
     r = resolve(os.fspath(source))
     if r.kind in ("d4rl", "card-shipped"):
@@ -130,7 +130,7 @@ def dest_format(dest: str, format: str | None = None) -> str:
 
 def dest_path(dest: str, format: str | None = None) -> Path:
     """Where ``save(data, dest)`` will write."""
-    from offshift.data.minari_io import check_dataset_id, minari_root
+    from offshift.data.minari_layout import check_dataset_id, minari_root
 
     fmt = dest_format(dest, format)
     if fmt == "d4rl":
@@ -153,7 +153,7 @@ def save(
     picks the Minari backend (``hdf5`` or ``arrow``).
     """
     from offshift.data.d4rl_io import save_d4rl
-    from offshift.data.minari_io import save_minari
+    from offshift.data.minari_write import save_minari
 
     dest = os.fspath(dest)
     fmt = dest_format(dest, format)
