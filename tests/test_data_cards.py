@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from offshift.collect.generate import build, generate
 from offshift.data.cards import DatasetCard, datasets_dir, get_card, list_cards, load_card
 from offshift.data.d4rl_io import load_d4rl
-from offshift.data.generate import NpzActor, build, generate, save_actor_npz
+from offshift.data.npz_actor import NpzActor, save_actor_npz
 from offshift.errors import ConfigError, DatasetError
 
 SHIPPED_MAX_BYTES = 2_100_000

@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from offshift.cli import main as cli_main
+from offshift.collect.generate import build, generate
 from offshift.data.cards import PolicyInfo, get_card, load_card
-from offshift.data.generate import NpzActor, build, generate, save_actor_npz
+from offshift.data.npz_actor import NpzActor, save_actor_npz
 from offshift.errors import ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, train_online
 from offshift.train import list_checkpoints

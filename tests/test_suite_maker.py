@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from offshift.cli import main as cli_main
+from offshift.collect.generate import build
+from offshift.collect.suite import pick_policies, write_suite
 from offshift.data.cards import datasets_dir, get_card, list_cards
-from offshift.data.generate import NpzActor, build, generate
-from offshift.data.suite import pick_policies, write_suite
+from offshift.data.npz_actor import NpzActor
 from offshift.errors import ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, train_online
 
@@ -145,7 +146,7 @@ def test_suite_refuses_to_overwrite_and_names_a_missing_random_card(suite, tmp_p
 def test_train_command_comes_from_the_record_without_resume(tmp_path):
     import json
 
-    from offshift.data.suite import train_command
+    from offshift.collect.suite import train_command
 
     (tmp_path / "records").mkdir()
     rec = {"command": "offshift online --algo=td3 '--command-line=offshift online ...' --env=Hopper-v5 --resume "

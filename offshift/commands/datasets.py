@@ -57,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                     "checkpoints of an `offshift online --algo td3` run, export both actors to "
                                     "datasets/policies/, write the medium, expert, medium-replay, medium-expert, "
                                     "imitate and imperfect cards (full size and -10k), and ship the -10k data with "
-                                    "checksums (rules: offshift/data/suite.py).")
+                                    "checksums (rules: offshift/collect/suite.py).")
     ps.add_argument("run", metavar="RUN", help="the run's --out folder (eval.csv, checkpoints/, records/)")
     ps.add_argument("--name", required=True, help="suite prefix, e.g. hopper (needs datasets/NAME-random.toml)")
     ps.add_argument("--run-as", default=None, metavar="PATH",
@@ -249,8 +249,8 @@ def _stat(st: Any) -> str:
 
 
 def run_build(args: argparse.Namespace) -> int:
+    from offshift.collect.generate import build
     from offshift.data.cards import get_card
-    from offshift.data.generate import build
 
     card = get_card(args.name)
     path, data = build(card, force=args.force, progress=not args.no_progress and sys.stderr.isatty(),
@@ -265,7 +265,7 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_suite(args: argparse.Namespace) -> int:
-    from offshift.data.suite import write_suite
+    from offshift.collect.suite import write_suite
 
     medium, expert, cards = write_suite(args.run, args.name, run_as=args.run_as, expert_step=args.expert_step,
                                         medium_step=args.medium_step, ship=not args.no_ship,

@@ -27,7 +27,7 @@ card               data                                                         
 The noise 0.1 of medium/expert is TD3's own exploration noise: D4RL sampled its SAC policies'
 stochastic actions, a deterministic TD3 actor needs noise to play that part. ``imitate`` and
 ``imperfect`` follow BCQ (sfujim/BCQ ``continuous_BCQ/main.py``: ``gaussian_std = 0.3``,
-``rand_action_p = 0.3``; see :mod:`offshift.data.generate`). The ``-10k`` replay card keeps a
+``rand_action_p = 0.3``; see :mod:`offshift.collect.rollout`). The ``-10k`` replay card keeps a
 seeded subset of whole episodes (``replay_select = "episodes"``), because TD3's first 25k
 steps are uniform random actions.
 
@@ -51,6 +51,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from offshift.atomic import atomic_path
+from offshift.collect.common import versions
+from offshift.collect.generate import generate
+from offshift.data.cards import datasets_dir, find_card, load_card
+from offshift.data.d4rl_io import save_d4rl
 from offshift.errors import ConfigError, DatasetError
 
 MEDIUM_BAND = (1 / 3, 1 / 2)
@@ -233,8 +237,6 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
                 datasets: Path, run_as: str, ship: bool, full: int = FULL_SIZE,
                 small: int = SMALL_SIZE, command: str | None = None, notes: str = "") -> list[CardText]:
     """The twelve cards (text) of ``name``'s suite; ``run_as`` is the run folder relative to the project root."""
-    from offshift.data.cards import find_card
-
     run_dir = Path(run_dir)
     random_card = find_card(f"{name}-random", datasets)
     if random_card is None:
@@ -256,7 +258,7 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
 
     def head(card: str, suffix: str) -> list[str]:
         return [f"# Dataset card: offshift datasets build {card}{suffix}",
-                f"# Written by: offshift datasets suite (offshift/data/suite.py) from the TD3 run {run_as}",
+                f"# Written by: offshift datasets suite (offshift/collect/suite.py) from the TD3 run {run_as}",
                 *_table({"dataset_id": f"offshift/{card}{suffix}-v0", "env_id": env_id})]
 
     for size in (full, small):
@@ -315,9 +317,6 @@ def write_suite(run_dir: str | os.PathLike[str], name: str, *, datasets: str | o
                 full: int = FULL_SIZE, small: int = SMALL_SIZE, command: str | None = None, notes: str = "",
                 log: Callable[[str], None] = print) -> tuple[Pick, Pick, list[Path]]:
     """Export the two actors, write the cards and (``ship``) the checksummed ``-10k`` files. Returns the cards."""
-    from offshift.data.cards import datasets_dir, load_card
-    from offshift.data.d4rl_io import save_d4rl
-    from offshift.data.generate import _versions, generate
     from offshift.policies import export_actor
 
     run_dir = Path(run_dir)
@@ -336,8 +335,7 @@ def write_suite(run_dir: str | os.PathLike[str], name: str, *, datasets: str | o
     (folder / "policies").mkdir(parents=True, exist_ok=True)
     for kind, p in (("medium", medium), ("expert", expert)):
         export_actor(p.checkpoint, folder / "policies" / f"{name}-{kind}.npz", force=True)
-    versions = _versions()
-    tail_versions = ["", "[generated_with]", *_table(versions)]
+    tail_versions = ["", "[generated_with]", *_table(versions())]
     for c, path in zip(cards, targets):
         lines = list(c.body)
         is_small = c.name.endswith(size_suffix(small))
