@@ -77,7 +77,10 @@ class DatasetMeta:
 
     @property
     def reward_transform(self) -> tuple[float, float]:
-        """Net ``(k, b)`` of every plain relabel in the provenance: ``r_now = k*r_orig + b``."""
+        """Net ``(k, b)`` of every relabel in the provenance: ``r_now = k*r_orig + b`` on every step that
+        is not a termination. An ``absorbing`` relabel pays ``b/(1-gamma)`` on terminal steps instead of
+        ``b`` (:mod:`offshift.relabel`), so there the pair is the shift's size, not the terminal reward's
+        transform; each step's ``terminal_mode`` and ``gamma`` stay in the provenance."""
         k, b = 1.0, 0.0
         for step in self.provenance:
             if step.get("op") == "relabel":
