@@ -16,9 +16,9 @@ updates). It
   ordinary transition whose TD target bootstraps through ``s'``. ``timeouts_as_terminals``
   stores a truncation as a terminal too -- what code on old gym's single ``done`` did, the
   reward-shifting authors' release included -- so a reproduction can say which it used;
-* adds the agent's insert-time bonus to every reward column when it has one
-  (``agent.insert_bonus(s, s')``: RND as the release computes it, at insert, unshifted and
-  unscaled, after the ``k*r + b`` relabel);
+* adds the agent's insert-time bonus to every reward column (``agent.insert_bonus(s, s')``:
+  RND as the release computes it, at insert, unshifted and unscaled, after the ``k*r + b``
+  relabel; 0 for the other agents);
 * reports each finished episode's raw task return (no shift, no intrinsic bonus) and
   calls ``agent.end_episode(step=t)``, where the agent's switch rule lives.
 
@@ -46,9 +46,10 @@ import numpy as np
 import torch
 
 from offshift.algos.base import OnlineAgent
-from offshift.algos.registry import Spaces, algorithm_module, make_config
+from offshift.algos.registry import Spaces, make_config
+from offshift.algos.registry import spec as algorithm_spec
 from offshift.buffer import Buffer, check_memory, memory_estimate
-from offshift.envs import check_algorithm_spaces, env_spaces, make_env
+from offshift.envs import env_spaces, make_env
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.relabel import check_shift_args, shifted_rewards
 from offshift.train import EpisodeStats, TrainerConfig, check_warmup
@@ -81,6 +82,7 @@ class Collector:
             raise ConfigError(f"mask_prob must be in (0, 1], got {mask_prob}")
         check_shift_args(0.0, scale, terminal_mode, gamma)
         self.env_id = env_id
+        self.minigrid_obs = minigrid_obs
         self.env = env if env is not None else make_env(env_id, env_kwargs=dict(env_kwargs or {}), minigrid_obs=minigrid_obs)
         self.timeouts_as_terminals = bool(timeouts_as_terminals)
         self.spaces: Spaces = env_spaces(self.env)
@@ -173,7 +175,6 @@ class Collector:
         self.check_agent(agent, buffer)
         finished: list[EpisodeStats] = []
         shifts = tuple(agent.reward_shifts)
-        insert_bonus = getattr(agent, "insert_bonus", None)
         for _ in range(int(steps)):
             obs = self._obs if self._obs is not None else self._reset()
             if self.steps < self.random_steps:
@@ -193,8 +194,7 @@ class Collector:
             # unless the run asks for old gym's behaviour (a time limit is a terminal).
             terminal = bool(terminated) or (bool(truncated) and self.timeouts_as_terminals)
             rewards = self.reward_row(float(reward), terminal, shifts)
-            if insert_bonus is not None:
-                rewards = rewards + np.float32(insert_bonus(torch.from_numpy(obs), torch.from_numpy(next_obs)))
+            rewards = rewards + np.float32(agent.insert_bonus(torch.from_numpy(obs), torch.from_numpy(next_obs)))
             buffer.add(obs, action, rewards, next_obs, terminal, mask)
             self.steps += 1
             self._ep_return += float(reward)
@@ -281,29 +281,23 @@ def build(
     timeouts_as_terminals: bool = False,
 ) -> OnlineSetup:
     """Config (name defaults, preset, overrides), env, agent, collector and buffer for a run."""
-    module = algorithm_module(algo, kind="online")
-    config = make_config(algo, preset, **dict(overrides or {}))
+    spec = algorithm_spec(algo, kind="online")
+    config = make_config(spec, preset, overrides)
     collector = Collector(
         env_id,
         seed=seed,
         random_steps=config.start_steps,
         env_kwargs=env_kwargs,
-        mask_prob=getattr(config, "mask_prob", 0.5),
         env=env,
         timeouts_as_terminals=timeouts_as_terminals,
-        minigrid_obs=minigrid_obs(config),
+        **{name: getattr(config, name) for name in spec.collector_fields},  # declared by the spec
     )
-    check_algorithm_spaces(algo, collector.spaces, env_id)
-    agent = module.make(config, collector.spaces, seed=seed, device=device)
+    spec.check_spaces(collector.spaces, env_id)
+    agent = spec.load().make(config, collector.spaces, seed=seed, device=device)
     capacity = int(buffer_size if buffer_size is not None else config.buffer_size)
     buffer = collector.make_buffer(agent, capacity, device=device, seed=buffer_seed)
     collector.check_agent(agent, buffer)
     return OnlineSetup(algo, env_id, int(seed), config, agent, collector, buffer)
-
-
-def minigrid_obs(config: Any) -> str:
-    """The MiniGrid observation encoding an algorithm config asks for (DQN/RND: ``minigrid_obs``)."""
-    return str(getattr(config, "minigrid_obs", "scaled"))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -318,7 +312,7 @@ class OnlineRunConfig:
     seed: int = 0
     preset: str = "paper"
     overrides: Mapping[str, Any] = field(default_factory=dict)
-    """Algorithm Config fields set on top of the preset (shifts, reward_shift, shift, ...)."""
+    """Algorithm Config fields set on top of the preset (shifts, batch_size, ...)."""
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     """Keyword arguments of the *training* env; evaluation always uses the default env."""
     eval_every: int = 5000
@@ -360,7 +354,6 @@ def trainer_config(run: OnlineRunConfig, algo_config: Any) -> TrainerConfig:
 
     return TrainerConfig(
         steps=run.steps // f,
-        batch_size=int(algo_config.batch_size),
         seed=run.seed,
         eval_every=to_trainer(run.eval_every),
         eval_episodes=run.eval_episodes,
@@ -374,9 +367,12 @@ def trainer_config(run: OnlineRunConfig, algo_config: Any) -> TrainerConfig:
     )
 
 
-def _record_shift(algo: str, shifts: Sequence[float]) -> float | None:
-    """The run's single shift where there is one (td3, dqn, rnd); None for multi-critic variants."""
-    return float(shifts[0]) if algo in ("td3", "dqn", "rnd") else None
+def record_shift(algo: str, shifts: Sequence[float]) -> float | None:
+    """The run record's single ``shift``: the one member's (td3, dqn, rnd), None for an agent whose
+    members are one ensemble of critics (the spec's ``ensemble``: rrs, ensemble-td3, bootstrapped-td3)."""
+    if algorithm_spec(algo).ensemble or len(shifts) != 1:
+        return None
+    return float(shifts[0])
 
 
 def train_online(
@@ -409,13 +405,14 @@ def train_online(
         timeouts_as_terminals=run.timeouts_as_terminals,
     )
     tcfg = trainer_config(run, setup.config)
+    batch_size = int(setup.config.batch_size)
     algo_dict = dataclasses.asdict(setup.config)
     shifts = tuple(float(b) for b in setup.agent.reward_shifts)
     base = {
         "kind": "online",
         "algorithm": run.algo,
         "algo_config": algo_dict,
-        "trainer": {k: v for k, v in tcfg.numbers_dict().items() if k != "device"},
+        "trainer": {k: v for k, v in tcfg.numbers_dict(batch_size=batch_size).items() if k != "device"},
         "env_id": run.env_id,
         "env_kwargs": dict(run.env_kwargs),
         "buffer_size": run.buffer_size,
@@ -432,7 +429,7 @@ def train_online(
         env_id=run.env_id,
         preset=run.preset,
         algo_config=algo_dict,
-        shift=_record_shift(run.algo, shifts),
+        shift=record_shift(run.algo, shifts),
         shifts=shifts,
         gamma=float(setup.config.gamma),
         seed=run.seed,
@@ -449,7 +446,7 @@ def train_online(
             "timeouts_as_terminals": run.timeouts_as_terminals,
         },
     )
-    encoding = minigrid_obs(setup.config)
+    encoding = setup.collector.minigrid_obs
     eval_env: Any = run.env_id if encoding == "scaled" else functools.partial(make_env, run.env_id, minigrid_obs=encoding)
     trainer = Trainer(
         setup.agent,
@@ -462,6 +459,7 @@ def train_online(
         collector=setup.collector,
         progress=progress,
         on_step=on_step,
+        batch_size=batch_size,
     )
     try:
         return trainer.run(resume=resume)

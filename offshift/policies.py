@@ -27,7 +27,10 @@ def actor_layers(checkpoint: str | os.PathLike[str], *, head: int = 0) -> list[t
         raise CheckpointError(f"{path}: no such checkpoint") from None
     except Exception as exc:  # torch raises several types for a corrupt or foreign file
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
-    actor = state.get("agent", {}).get("actor") if isinstance(state, dict) else None
+    agent = state.get("agent", {}) if isinstance(state, dict) else {}
+    # The shared agent state (offshift.algos.common.agent_state) keeps networks under "modules";
+    # checkpoints written before it had the actor at the top level.
+    actor = agent.get("modules", {}).get("actor") if isinstance(agent.get("modules"), dict) else agent.get("actor")
     if not isinstance(actor, dict):
         raise CheckpointError(f"{path}: field 'agent.actor' missing (not a TD3-family checkpoint)")
     layers = []

@@ -74,12 +74,13 @@ class Arm:
     overrides: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from offshift.algos.registry import ONLINE
+        from offshift.algos.registry import names
 
         if not isinstance(self.label, str) or not self.label:
             raise ConfigError(f"arms: label must be a non-empty string, got {self.label!r}")
-        if self.algo not in ONLINE:
-            raise ConfigError(f"arms: algo must be one of {', '.join(ONLINE)}, got {self.algo!r}")
+        online = names("online")
+        if self.algo not in online:
+            raise ConfigError(f"arms: algo must be one of {', '.join(online)}, got {self.algo!r}")
         if not isinstance(self.overrides, Mapping):
             raise ConfigError(f"arms: overrides of '{self.label}' must be a table, got {self.overrides!r}")
 
@@ -122,8 +123,10 @@ class SweepSpec:
 
     def _check_values(self) -> None:
         """Every value of the right type and range, so that a bad spec fails here, not in each job."""
-        from offshift.algos.registry import OFFLINE
+        from offshift.algos.registry import names
         from offshift.relabel import TERMINAL_MODES
+
+        offline = names("offline")
 
         def number(v: Any) -> bool:
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
@@ -135,7 +138,7 @@ class SweepSpec:
             ("seeds", lambda v: count(v, 0), "integers >= 0"),
             ("datasets", lambda v: isinstance(v, str) and bool(v), "names"),
             ("envs", lambda v: isinstance(v, str) and bool(v), "env ids"),
-            ("algorithms", lambda v: v in OFFLINE, f"offline algorithms ({', '.join(OFFLINE)})"),
+            ("algorithms", lambda v: v in offline, f"offline algorithms ({', '.join(offline)})"),
             ("shifts", number, "finite numbers"),
             ("scales", lambda v: number(v) and v > 0, "finite numbers > 0"),
             ("terminal_modes", lambda v: v in TERMINAL_MODES, f"terminal modes ({', '.join(TERMINAL_MODES)})"),
@@ -624,7 +627,7 @@ def _train(job: Job, out: Path, command: str | None, *, allow_reshift: bool = Fa
     if job.kind == "offline":
         from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
 
-        trainer = TrainerConfig(batch_size=_batch_size(p["algo"], p["preset"], p["overrides"]), **p.pop("trainer"))
+        trainer = TrainerConfig(**p.pop("trainer"))  # the batch size is the algorithm config's
         run = OfflineRunConfig(trainer=trainer, **{**p, "shifts": tuple(p["shifts"])})
         return train_offline(run, out, resume=True, progress=False, command=command, allow_reshift=allow_reshift)
     from offshift.online import OnlineRunConfig, train_online
@@ -635,14 +638,6 @@ def _train(job: Job, out: Path, command: str | None, *, allow_reshift: bool = Fa
 def _tuples(overrides: Mapping[str, Any]) -> dict[str, Any]:
     """TOML/JSON lists as the tuples Config fields take (``actor_hidden = [64, 64]``)."""
     return {k: tuple(v) if isinstance(v, list) else v for k, v in dict(overrides).items()}
-
-
-def _batch_size(algo: str, preset: str, overrides: Mapping[str, Any]) -> int:
-    from offshift.algos.registry import algorithm_module
-    from offshift.train import build_algo_config
-
-    cfg, _ = build_algo_config(algorithm_module(algo, kind="offline"), preset, _tuples(overrides), None)
-    return int(cfg.batch_size)
 
 
 # -- executors --------------------------------------------------------------------------
@@ -870,11 +865,10 @@ def check_inputs(spec: SweepSpec, jobs: Sequence[Job], spec_path: str | os.PathL
         if j.kind == "offline" and p["algo"] not in configs:  # presets and overrides make a valid Config
             configs.add(p["algo"])
             try:
-                from offshift.algos.registry import algorithm_module
-                from offshift.train import check_overrides
+                from offshift.algos.registry import check_overrides, make_config
 
-                check_overrides(algorithm_module(p["algo"], kind="offline"), _tuples(p["overrides"]), flag="")
-                _batch_size(p["algo"], p["preset"], p["overrides"])
+                check_overrides(p["algo"], _tuples(p["overrides"]), flag="")
+                make_config(p["algo"], p["preset"], _tuples(p["overrides"]))
             except ConfigError as exc:
                 raise ConfigError(f"{spec_path}: overrides.{p['algo']}: {exc}") from None
         if j.kind == "offline":
@@ -897,7 +891,8 @@ def check_inputs(spec: SweepSpec, jobs: Sequence[Job], spec_path: str | os.PathL
                 raise DatasetError(f"{spec_path}: datasets: {data.meta.source or ds}: has no transitions")
             del data
     if online:
-        from offshift.envs import check_algorithm_spaces, env_spaces, make_env
+        from offshift.algos.registry import spec as algorithm_spec
+        from offshift.envs import env_spaces, make_env
 
         for env_id, algos in online.items():
             try:
@@ -910,7 +905,7 @@ def check_inputs(spec: SweepSpec, jobs: Sequence[Job], spec_path: str | os.PathL
                 env.close()
             for algo in sorted(algos):
                 try:
-                    check_algorithm_spaces(algo, spaces, env_id)
+                    algorithm_spec(algo, kind="online").check_spaces(spaces, env_id)
                 except ConfigError as exc:
                     raise ConfigError(f"{spec_path}: arms: {exc}") from None
 

@@ -32,14 +32,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import math
 import os
 import re
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence, runtime_checkable
 
@@ -72,8 +71,6 @@ class TrainerConfig:
 
     steps: int
     """Trainer steps. Offline: one gradient update each. Online: env steps, then updates."""
-    batch_size: int = 256
-    """Minibatch size of every update (the algorithm's authors' value is set by the caller)."""
     seed: int = 0
     """Run seed: buffer sampling, agent initialisation and evaluation episodes derive from it."""
     eval_every: int = 5000
@@ -95,9 +92,16 @@ class TrainerConfig:
     """Gradient updates per trainer step (after ``update_after``)."""
     max_eval_envs: int = 64
     """Sub-envs of the evaluation vector env (all policies together)."""
+    batch_size: InitVar[int | None] = None
+    """Only for a Trainer driven by hand with an agent that has no algorithm config (a test's
+    stub). Not a field: a run's batch size is its algorithm config's ``batch_size``, which the
+    runners pass to :class:`Trainer` (and record in ``trainer_config``)."""
 
-    def __post_init__(self) -> None:
-        positive = ("steps", "batch_size", "eval_episodes", "log_every", "keep_checkpoints", "max_eval_envs")
+    def __post_init__(self, batch_size: int | None) -> None:
+        if batch_size is not None and (not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1):
+            raise ConfigError(f"trainer batch_size must be an integer >= 1, got {batch_size!r}")
+        object.__setattr__(self, "_batch_size", batch_size)
+        positive = ("steps", "eval_episodes", "log_every", "keep_checkpoints", "max_eval_envs")
         for name in positive:
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ConfigError(f"trainer {name} must be an integer >= 1, got {getattr(self, name)!r}")
@@ -113,12 +117,18 @@ class TrainerConfig:
     # resumed run may log or checkpoint at another rate.
     BOOKKEEPING = ("checkpoint_every", "log_every", "keep_checkpoints")
 
-    def numbers_dict(self) -> dict[str, Any]:
-        """The fields that determine the run's numbers (what config hashes cover)."""
-        d = dataclasses.asdict(self)
+    def numbers_dict(self, *, batch_size: int) -> dict[str, Any]:
+        """The fields that determine the run's numbers (what config hashes cover), with the
+        batch size the run samples (its algorithm config's)."""
+        d = {**dataclasses.asdict(self), "batch_size": int(batch_size)}
         for k in self.BOOKKEEPING:
             d.pop(k)
         return d
+
+    @property
+    def hand_batch_size(self) -> int | None:
+        """The ``batch_size`` given to a hand-driven TrainerConfig (None: the runner's)."""
+        return self._batch_size  # type: ignore[attr-defined, no-any-return]
 
 
 def resolve_device(name: str) -> torch.device:
@@ -373,7 +383,8 @@ class Trainer:
 
     ``checkpoint_key`` is the hash of the whole process config: a checkpoint carrying
     another key is refused on resume. ``eval_spec`` gives the env and references; its
-    episodes, seed and sub-env count are taken from ``config``.
+    episodes, seed and sub-env count are taken from ``config``. ``batch_size``: the rows of
+    every update, the algorithm config's (the runners pass ``algo_config.batch_size``).
     """
 
     def __init__(
@@ -389,12 +400,14 @@ class Trainer:
         collector: Collector | None = None,
         progress: bool | None = None,
         on_step: Callable[[int], None] | None = None,
+        batch_size: int | None = None,
     ) -> None:
         if len(records) != agent.num_policies:
             raise ValueError(f"need one record template per policy: {len(records)} != {agent.num_policies}")
         self.agent = agent
         self.buffer = buffer
         self.config = config
+        self.batch_size = _one_batch_size(batch_size, config.hand_batch_size)
         self.device = resolve_device(config.device)
         self.eval_spec = dataclasses.replace(
             eval_spec, episodes=config.eval_episodes, seed=config.seed, max_envs=config.max_eval_envs
@@ -553,7 +566,7 @@ class Trainer:
                 )
         if self.step >= cfg.update_after:
             for _ in range(cfg.updates_per_step):
-                metrics = self.agent.update(self.buffer.sample(cfg.batch_size))
+                metrics = self.agent.update(self.buffer.sample(self.batch_size))
                 self._accumulate(metrics)
                 self.updates += 1
 
@@ -780,7 +793,7 @@ class Trainer:
             )
             rec = dataclasses.replace(
                 template,
-                trainer_config=dataclasses.asdict(self.config),
+                trainer_config={**dataclasses.asdict(self.config), "batch_size": self.batch_size},
                 device=str(self.device),
                 references=None if self.eval_spec.references is None else self.eval_spec.references.to_dict(),
                 eval_env=self.eval_spec.env if isinstance(self.eval_spec.env, str) else template.env_id,
@@ -807,6 +820,18 @@ class Trainer:
     def _close_logs(self) -> None:
         if self.tb is not None:
             self.tb.close()
+
+
+def _one_batch_size(given: int | None, hand: int | None) -> int:
+    """The Trainer's batch size: the runner's (the algorithm config's), else a hand-driven config's."""
+    if given is not None and (not isinstance(given, int) or isinstance(given, bool) or given < 1):
+        raise ConfigError(f"batch_size must be an integer >= 1, got {given!r}")
+    if given is not None and hand is not None and given != hand:
+        raise ConfigError(f"TrainerConfig batch_size {hand} disagrees with the algorithm's batch_size {given}; "
+                          "the batch size is the algorithm config's (--batch-size, or batch_size in the overrides)")
+    if given is None and hand is None:
+        raise ConfigError("the Trainer needs a batch size: pass the algorithm config's batch_size")
+    return int(given if given is not None else hand)  # type: ignore[arg-type]
 
 
 def _eval_seeds(spec: EvalSpec) -> tuple[int, ...]:
@@ -876,50 +901,6 @@ class OfflineRunConfig:
             raise ConfigError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
 
 
-_DISCOUNT_FIELDS = ("discount", "gamma")
-
-
-def build_algo_config(
-    module: Any, preset: str, overrides: Mapping[str, Any], gamma: float | None, *, steps: int | None = None
-) -> tuple[Any, float]:
-    """``module.Config`` from a preset, overrides and an optional discount; returns (config, discount).
-
-    Warm-ups given as a fraction of the budget (``module.WARMUP_FIELDS``: count field ->
-    fraction field, e.g. CQL's ``policy_eval_start`` <- ``policy_eval_fraction``) become
-    counts ``round(fraction * steps)`` when the run's budget ``steps`` is given; an explicit
-    count in ``overrides`` (``--set policy_eval_start=N``) replaces a preset's fraction.
-    """
-    presets = getattr(module, "PRESETS", {})
-    if preset not in presets:
-        raise ConfigError(f"unknown preset '{preset}' for {module.__name__}; choose one of {', '.join(sorted(presets))}")
-    fields = {f.name for f in dataclasses.fields(module.Config)}
-    values = {**presets[preset], **dict(overrides)}
-    unknown = sorted(set(values) - fields)
-    if unknown:
-        raise ConfigError(f"unknown {module.__name__}.Config field(s): {', '.join(unknown)}")
-    for count, fraction in getattr(module, "WARMUP_FIELDS", {}).items():
-        if fraction is None:
-            continue
-        if count in overrides:
-            if overrides.get(fraction) is not None:
-                raise ConfigError(f"{count}={overrides[count]} and {fraction}={overrides[fraction]} both set; give one")
-            values[fraction] = None  # the explicit count is the warm-up
-        if values.get(fraction) is not None and steps is not None:
-            values[count] = round(float(values[fraction]) * steps)
-    name = next((f for f in _DISCOUNT_FIELDS if f in fields), None)
-    if gamma is not None:
-        if name is None:
-            raise ConfigError(f"{module.__name__}.Config has no discount field to set gamma={gamma}")
-        if name in overrides and float(overrides[name]) != gamma:
-            raise ConfigError(f"gamma={gamma} disagrees with {name}={overrides[name]}")
-        values[name] = gamma
-    config = module.Config(**values)
-    discount = getattr(config, name) if name is not None else None
-    if discount is None:
-        raise ConfigError(f"{module.__name__}.Config has no discount field (one of {_DISCOUNT_FIELDS})")
-    return config, float(discount)
-
-
 def check_warmup(what: str, warmup: int, budget: int, *, unit: str = "updates") -> None:
     """Refuse a run whose budget of ``budget`` updates ends inside (or at the end of) a warm-up
     of ``warmup`` updates: nothing after the warm-up would be trained, so every shift of a sweep
@@ -967,24 +948,32 @@ def train_offline(
     resume: bool = False,
     progress: bool | None = None,
     data: Any = None,
-    module: Any = None,
+    spec: Any = None,
     command: str | None = None,
     on_step: Callable[[int], None] | None = None,
     allow_reshift: bool = False,
 ) -> list[RunRecord]:
     """Load → relabel into the buffer → train M members → one record per member (see module doc).
 
-    ``data`` (a :class:`Transitions`) skips loading ``run.dataset``; ``module`` replaces the
-    registry's algorithm module (tests, plug-ins). Data whose provenance already records a
-    relabel is not shifted again (b != 0 or k != 1) unless ``allow_reshift``.
+    ``data`` (a :class:`Transitions`) skips loading ``run.dataset``; ``spec`` (an
+    :class:`~offshift.algos.registry.AlgorithmSpec`) replaces the registry's spec of ``run.algo``
+    (tests, plug-ins). Data whose provenance already records a relabel is not shifted again
+    (b != 0 or k != 1) unless ``allow_reshift``.
     """
-    from offshift.algos.registry import Spaces, algorithm_module
+    from offshift.algos.registry import Spaces, make_config
+    from offshift.algos.registry import spec as algorithm_spec
     from offshift.buffer import reward_columns
     from offshift.evaluate import make_env, reference_scores
     from offshift.records import DatasetInfo, config_hash
 
-    module = module if module is not None else algorithm_module(run.algo, kind="offline")
-    algo_config, gamma = build_algo_config(module, run.preset, run.overrides, run.gamma, steps=run.trainer.steps)
+    spec = algorithm_spec(spec if spec is not None else run.algo, kind="offline")
+    overrides = dict(run.overrides)
+    if run.gamma is not None:  # the run's discount is the algorithm's
+        if "gamma" in overrides and float(overrides["gamma"]) != run.gamma:
+            raise ConfigError(f"gamma={run.gamma} disagrees with gamma={overrides['gamma']} in the overrides")
+        overrides["gamma"] = run.gamma
+    algo_config = make_config(spec, run.preset, overrides, steps=run.trainer.steps)
+    gamma, batch_size = float(algo_config.gamma), int(algo_config.batch_size)
     device = resolve_device(run.trainer.device)
     if data is None:
         from offshift.data.io import load
@@ -1010,31 +999,19 @@ def train_offline(
         spaces = Spaces.from_gym(env.observation_space, env.action_space)
     finally:
         env.close()
-    for name in getattr(module, "WARMUP_FIELDS", {}):
+    spec.check_spaces(spaces, env_id)
+    for name in spec.warmups:
         check_warmup(f"{run.algo}.{name}", getattr(algo_config, name), run.trainer.steps)
 
     M = len(run.shifts)
-    # One batch size: the Trainer samples what the record's algo_config says. Set in one of the two
-    # places (the Trainer's, or the algorithm's overrides/preset), it wins; set differently in both, refused.
     trainer_cfg = run.trainer
-    algo_batch = getattr(algo_config, "batch_size", None)
-    if isinstance(algo_batch, int) and algo_batch != trainer_cfg.batch_size:
-        if trainer_cfg.batch_size == TrainerConfig.__dataclass_fields__["batch_size"].default:
-            trainer_cfg = dataclasses.replace(trainer_cfg, batch_size=algo_batch)  # the algorithm's (BCQ 100)
-        elif "batch_size" not in run.overrides:
-            algo_config = dataclasses.replace(algo_config, batch_size=trainer_cfg.batch_size)
-        else:
-            raise ConfigError(
-                f"trainer batch_size {trainer_cfg.batch_size} disagrees with {run.algo} batch_size {algo_batch}; "
-                "set it in one place"
-            )
     from offshift.buffer import batch_memory_estimate, check_memory, memory_estimate
 
     obs_shape, act_shape = tuple(data.observations.shape[1:]), tuple(data.actions.shape[1:])
     check_memory(memory_estimate(len(data), obs_shape, act_shape, num_rewards=M), f"{where}: the buffer ({len(data):,} rows)",
                  device=device)
-    check_memory(batch_memory_estimate(trainer_cfg.batch_size, obs_shape, act_shape, members=M),
-                 f"batch_size {trainer_cfg.batch_size:,}", device=device)
+    check_memory(batch_memory_estimate(batch_size, obs_shape, act_shape, members=M),
+                 f"batch_size {batch_size:,}", device=device)
     if run.shift_via == "relabel":
         rewards = reward_columns(data, run.shifts, scale=run.scale, terminal_mode=run.terminal_mode, gamma=gamma)
         init_offsets = None
@@ -1044,7 +1021,7 @@ def train_offline(
     buffer = Buffer.from_transitions(
         data, rewards, device=device, seed=derive_seed(trainer_cfg.seed, BUFFER_SEED_STREAM)
     )
-    agent = module.make(algo_config, spaces, members=M, seed=trainer_cfg.seed, device=device, init_offsets=init_offsets)
+    agent = spec.load().make(algo_config, spaces, members=M, seed=trainer_cfg.seed, device=device, init_offsets=init_offsets)
     if agent.num_policies != M or agent.members != M:
         raise ConfigError(f"{run.algo}: agent has {agent.members} members / {agent.num_policies} policies, expected {M}")
 
@@ -1054,7 +1031,7 @@ def train_offline(
         "kind": "offline",
         "algorithm": run.algo,
         "algo_config": algo_dict,
-        "trainer": trainer_cfg.numbers_dict(),
+        "trainer": trainer_cfg.numbers_dict(batch_size=batch_size),
         "dataset_checksum": checksum,
         "env_id": env_id,
         "max_episode_steps": run.max_episode_steps,
@@ -1111,51 +1088,9 @@ def train_offline(
         checkpoint_key=resume_key,
         progress=progress,
         on_step=on_step,
+        batch_size=batch_size,
     )
     return trainer.run(resume=resume)
-
-
-def check_overrides(module: Any, overrides: Mapping[str, Any], flag: str = "--set") -> None:
-    """Each override has the type its ``module.Config`` field declares, and numbers are finite.
-
-    ``--set actor_lr=abc`` (a string) or ``=nan`` would otherwise reach torch as a learning rate;
-    raise :class:`ConfigError` naming the field, the value and the expected type. Unknown
-    fields are left to :func:`build_algo_config`.
-    """
-    name = getattr(module, "__name__", "algorithm").rsplit(".", 1)[-1]
-    types = {f.name: str(f.type) for f in dataclasses.fields(module.Config)}
-    for key, value in overrides.items():
-        declared = types.get(key)
-        if declared is None:
-            continue
-        optional = "None" in declared
-        base = declared.replace("| None", "").replace("None |", "").strip()
-        if value is None:
-            if optional:
-                continue
-            ok = False
-        elif base == "bool":
-            ok = isinstance(value, bool)
-        elif base == "int":
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif base == "float":
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-        elif base == "str":
-            ok = isinstance(value, str)
-        elif base.startswith("tuple[int"):
-            ok = isinstance(value, (tuple, list)) and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
-        else:
-            continue
-        if not ok:
-            want = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string"}.get(
-                base, "a list of integers" if base.startswith("tuple") else base)
-            raise ConfigError(f"{flag + ' ' if flag else ''}{key}={_shown(value)}: {name}.{key} must be {want}" + (" or null" if optional else ""))
-
-
-def _shown(value: Any) -> str:
-    if isinstance(value, float) and not math.isfinite(value):
-        return repr(value)
-    return json.dumps(value) if isinstance(value, (str, list, tuple, bool)) or value is None else str(value)
 
 
 def parse_shifts(text: str) -> tuple[float, ...]:

@@ -50,8 +50,10 @@ def base_args(tmp_path, *extra):
         (["--preset", "huge"], "unknown preset 'huge'"),
         (["--shifts", "0,x,8"], "'x' is not a number"),
         (["--shifts", "0,,8"], "--shifts"),
-        (["--shift", "abc"], "--shift: 'abc' is not a number"),
-        (["--shift", "1", "--shifts", "0,1"], "not both"),
+        (["--shift", "abc"], "'abc' is not a number"),  # --shift B: the older spelling of --shifts B
+        (["--shift", "1", "--shifts", "0,1"], "give the shifts once"),
+        (["--shifts", "0,1", "--shifts", "2"], "give the shifts once"),
+        (["--shift", "0,1"], "--shift takes one shift"),
         (["--device", "cuda"] if not torch.cuda.is_available() else ["--device", "cuda:99"], "CUDA"),
         (["--device", "tpu"], "device"),
         (["--terminal-mode", "sticky"], "terminal_mode"),
@@ -165,9 +167,9 @@ def test_real_algorithms_resume_exactly(tmp_path, algo):
                          "num_eval_actions": 4},
                  "cql": {"actor_hidden": (16, 16), "critic_hidden": (16, 16), "policy_eval_start": 5}}[algo]
     cfg = OfflineRunConfig(
-        algo=algo, dataset="<test>", preset="small", shifts=(0.0, 8.0), max_episode_steps=10, overrides=overrides,
-        trainer=TrainerConfig(steps=24, batch_size=16, seed=0, eval_every=8, eval_episodes=2, checkpoint_every=8,
-                              log_every=4),
+        algo=algo, dataset="<test>", preset="small", shifts=(0.0, 8.0), max_episode_steps=10,
+        overrides={**overrides, "batch_size": 16},
+        trainer=TrainerConfig(steps=24, seed=0, eval_every=8, eval_episodes=2, checkpoint_every=8, log_every=4),
     )
     full = train_offline(cfg, tmp_path / "full", data=data, progress=False)
 

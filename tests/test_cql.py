@@ -49,7 +49,9 @@ def test_presets_say_whose_settings_they_are():
     assert small.policy_eval_fraction == cql.SMALL_WARMUP_FRACTION == 0.08
     differ = {f for f in cql.PRESETS["small"] if getattr(small, f) != getattr(paper, f)}
     assert differ == {"actor_hidden", "critic_hidden", "policy_eval_fraction"}
-    assert set(cql.WARMUP_FIELDS) == {"policy_eval_start"}
+    from offshift.algos.registry import spec
+
+    assert dict(spec("cql").warmups) == {"policy_eval_start": "policy_eval_fraction"}
 
 
 def test_rlkit_init_is_fanin_init_on_the_out_dimension_and_members_are_identical():
@@ -94,18 +96,19 @@ def test_default_init_is_nn_linear_bit_for_bit():
 
 
 def test_warmup_fraction_resolves_against_the_budget_and_an_explicit_count_wins():
-    from offshift.train import build_algo_config
+    from offshift.algos.registry import make_config
 
-    cfg, _ = build_algo_config(cql, "small", {}, None, steps=3000)
+    cfg = make_config("cql", "small", steps=3000)
     assert (cfg.policy_eval_start, cfg.policy_eval_fraction) == (240, 0.08)
-    cfg, _ = build_algo_config(cql, "small", {"policy_eval_start": 7}, None, steps=3000)
+    cfg = make_config("cql", "small", {"policy_eval_start": 7}, steps=3000)
     assert (cfg.policy_eval_start, cfg.policy_eval_fraction) == (7, None)
-    cfg, _ = build_algo_config(cql, "paper", {"policy_eval_fraction": 0.25}, None, steps=1000)
+    cfg = make_config("cql", "paper", {"policy_eval_fraction": 0.25}, steps=1000)
     assert cfg.policy_eval_start == 250
-    cfg, _ = build_algo_config(cql, "paper", {}, None, steps=1000)
+    cfg = make_config("cql", "paper", steps=1000)
     assert cfg.policy_eval_start == 40_000  # a fixed count: checked, not scaled
+    assert make_config("cql", "small").policy_eval_start == 40_000  # no budget given: the fraction stays unresolved
     with pytest.raises(ConfigError, match="both set"):
-        build_algo_config(cql, "small", {"policy_eval_start": 7, "policy_eval_fraction": 0.1}, None, steps=100)
+        make_config("cql", "small", {"policy_eval_start": 7, "policy_eval_fraction": 0.1}, steps=100)
     with pytest.raises(ConfigError, match="policy_eval_fraction"):
         cql.Config(policy_eval_fraction=1.0)
 

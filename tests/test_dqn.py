@@ -22,6 +22,11 @@ def agent(name="dqn", seed=0, **kw):
     return dqn.make(make_config(name, **{**extra, **kw}), SPACES, seed=seed)
 
 
+def target(a, b, bonus=None):
+    """``a.td_target`` on a Batch: its reward columns ``[M, B]``, next observations and ``1 - terminations``."""
+    return a.td_target(b.rewards.T, b.next_observations, 1.0 - b.terminations, bonus)
+
+
 def batch(M=1, B=32, seed=0, terminal=0.25):
     g = torch.Generator().manual_seed(seed)
     return Batch(
@@ -39,7 +44,8 @@ def test_defaults():
     assert c.rnd_hidden == (512, 512) and c.rnd_out == 512 and c.rnd_lr == 1e-4  # release RND.py NN
     assert (c.rnd_input, c.rnd_bonus_timing, c.rnd_optimizer, c.minigrid_obs) == ("current", "insert", "release", "raw")
     assert make_config("rnd").rnd and not make_config("dqn").rnd
-    assert make_config("rnd", shift=-1.5).reward_shifts == (-1.5,)
+    assert make_config("rnd", shifts=(-1.5,)).reward_shifts == (-1.5,)
+    assert make_config("rnd", shift=-1.5) == make_config("rnd", shifts=(-1.5,))  # the older spelling of one shift
     a = agent()
     assert len(a.q.layers) == 2  # fc1, fc2 of the release's QNet
 
@@ -56,13 +62,12 @@ def test_epsilon_schedules():
 @pytest.mark.parametrize(
     "kw,match",
     [
-        (dict(shift=-0.5, shifts=(0.0, 1.0)), "either shift"),
         (dict(shifts=()), "shifts"),
-        (dict(shift=float("nan")), "shift"),
+        (dict(shifts=(float("nan"),)), "shifts"),
         (dict(loss="l1"), "loss"),
         (dict(eps_schedule="cosine"), "eps_schedule"),
         (dict(rnd_input="both"), "rnd_input"),
-        (dict(target_tau=0.0), "target_tau"),
+        (dict(tau=0.0), "tau"),
         (dict(hidden=(0,)), "hidden"),
         (dict(eps_start=1.5), "eps_start"),
     ],
@@ -85,9 +90,9 @@ def test_td_target_terminal_and_bootstrap():
     b = batch(terminal=0.0)
     with torch.no_grad():
         q_next = a.q_target(b.next_observations[None]).max(-1).values[0]
-    torch.testing.assert_close(a.td_target(b)[0], b.rewards[:, 0] + 0.98 * q_next)
+    torch.testing.assert_close(target(a, b)[0], b.rewards[:, 0] + 0.98 * q_next)
     t = Batch(b.observations, b.actions, b.rewards, b.next_observations, torch.ones(32))
-    torch.testing.assert_close(a.td_target(t)[0], b.rewards[:, 0])
+    torch.testing.assert_close(target(a, t)[0], b.rewards[:, 0])
 
 
 def test_rnd_bonus_enters_the_target_at_sample_time():
@@ -95,10 +100,10 @@ def test_rnd_bonus_enters_the_target_at_sample_time():
     b = batch()
     bonus = a.bonus(b.next_observations)  # the current predictor's error, per row
     assert bonus.shape == (32,) and (bonus >= 0).all() and (bonus <= 1.0).all()
-    expected_y = a.td_target(b, bonus)
-    torch.testing.assert_close(expected_y - a.td_target(b), bonus[None].expand(1, 32))
+    expected_y = target(a, b, bonus)
+    torch.testing.assert_close(expected_y - target(a, b), bonus[None].expand(1, 32))
     m = a.update(b)
-    torch.testing.assert_close(m["target"], expected_y.mean(-1))
+    torch.testing.assert_close(m["target_mean"], expected_y.mean(-1))
     torch.testing.assert_close(m["bonus"], bonus.mean())
     # the bonus of the same transitions falls as the predictor learns them: recomputed, not stored
     for _ in range(100):
@@ -121,9 +126,9 @@ def test_release_rnd_bonus_is_taken_at_insert_and_not_added_again():
     torch.testing.assert_close(torch.tensor(a.insert_bonus(s, s2)), a.bonus(s[None])[0])
     assert agent("dqn").insert_bonus(s, s2) == 0.0
     assert agent("rnd", rnd_bonus_timing="sample").insert_bonus(s, s2) == 0.0
-    y = a.td_target(b)  # the stored rewards already hold the bonus: the target adds nothing
+    y = target(a, b)  # the stored rewards already hold the bonus: the target adds nothing
     m = a.update(b)
-    torch.testing.assert_close(m["target"], y.mean(-1))
+    torch.testing.assert_close(m["target_mean"], y.mean(-1))
 
 
 def test_rnd_bonus_is_clipped():
@@ -193,7 +198,7 @@ def test_one_update_changes_every_trained_parameter(name):
 
 
 def test_hard_target_update_period():
-    a = agent("dqn", target_tau=1.0, target_update_period=3)
+    a = agent("dqn", tau=1.0, target_update_period=3)
     for i in range(2):
         a.update(batch(seed=i))
     assert not all(torch.equal(p, q) for p, q in zip(a.q.parameters(), a.q_target.parameters()))
@@ -204,7 +209,7 @@ def test_hard_target_update_period():
 def test_sweep_member_reproduces_the_single_run():
     shifts = (-1.0, 0.0, 0.5)
     sweep = agent("dqn", shifts=shifts, seed=2)
-    singles = [agent("dqn", shift=b, seed=2) for b in shifts]
+    singles = [agent("dqn", shifts=(b,), seed=2) for b in shifts]
     for i in range(5):
         raw = batch(seed=i)
         cols = raw.rewards + torch.tensor(shifts)[None]  # column m = r + b_m, as the collector writes

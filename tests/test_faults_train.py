@@ -204,7 +204,8 @@ def test_bad_flags_are_one_line(pendulum_file, tmp_path, capsys, extra, match):
 
 
 def test_library_path_uses_the_algorithms_batch_size(tmp_path):
-    """train_offline with the Trainer's default batch size trains (and records) BCQ's 100, like the CLI."""
+    """train_offline samples (and records) the algorithm config's batch size, BCQ's 100 by default, like
+    the CLI; the overrides set it; a hand-set TrainerConfig batch size that disagrees is refused."""
     from test_train import pendulum_data
 
     from offshift.errors import ConfigError
@@ -218,13 +219,12 @@ def test_library_path_uses_the_algorithms_batch_size(tmp_path):
                            max_episode_steps=2)
     (rec,) = train_offline(run, tmp_path / "a", data=data, progress=False)
     assert rec.trainer_config["batch_size"] == rec.algo_config["batch_size"] == 100
-    trainer64 = dataclasses.replace(trainer, batch_size=64)
-    mine = OfflineRunConfig(algo="bcq", dataset="<memory>", trainer=trainer64, preset="small", overrides=tiny,
-                            max_episode_steps=2)
+    mine = dataclasses.replace(run, overrides={**tiny, "batch_size": 64})
     (rec,) = train_offline(mine, tmp_path / "b", data=data, progress=False)
     assert rec.trainer_config["batch_size"] == rec.algo_config["batch_size"] == 64  # the one that was set
-    both = dataclasses.replace(mine, overrides={**tiny, "batch_size": 32})
-    with pytest.raises(ConfigError, match="trainer batch_size 64 disagrees with bcq batch_size 32"):
+    both = dataclasses.replace(mine, trainer=TrainerConfig(steps=2, batch_size=32, eval_every=0, eval_episodes=1,
+                                                           checkpoint_every=0))
+    with pytest.raises(ConfigError, match="TrainerConfig batch_size 32 disagrees with the algorithm's batch_size 64"):
         train_offline(both, tmp_path / "c", data=data, progress=False)
 
 

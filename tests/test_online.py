@@ -4,6 +4,7 @@ bad input (CLI included)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -17,6 +18,12 @@ from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, build, train_online
 from offshift.relabel import shifted_rewards
 from offshift.train import list_checkpoints
+
+
+def target(agent, b):
+    """``agent.td_target`` on a Batch: reward columns ``[M, B]``, next observations, ``1 - terminations``."""
+    return agent.td_target(b.rewards.T, b.next_observations, 1.0 - b.terminations)
+
 
 TINY_TD3 = {"hidden": (16, 16), "start_steps": 20, "batch_size": 16}
 TINY_DQN = {"hidden": (16, 16), "batch_size": 16, "rnd_hidden": (16, 16, 16), "rnd_out": 8}
@@ -86,7 +93,7 @@ def test_truncation_bootstraps_termination_does_not():
     np.testing.assert_array_equal(s.buffer.observations[5].numpy(), rec.resets[1])  # next episode starts fresh
     assert not np.array_equal(s.buffer.next_observations[4].numpy(), s.buffer.observations[5].numpy())
     b = s.buffer.gather(torch.tensor([4]))
-    y = s.agent.td_target(b)
+    y = target(s.agent, b)
     assert (y - b.rewards.T).abs().item() > 0  # the truncated step bootstraps through s'
 
     # Hopper under random actions falls: those ends are terminations
@@ -99,7 +106,7 @@ def test_truncation_bootstraps_termination_does_not():
     assert term.sum() >= 1 and set(np.flatnonzero(term)) <= set(ends)
     i = int(np.flatnonzero(term)[0])
     b = h.buffer.gather(torch.tensor([i]))
-    torch.testing.assert_close(h.agent.td_target(b), b.rewards.T)  # y = r: no bootstrap at a termination
+    torch.testing.assert_close(target(h.agent, b), b.rewards.T)  # y = r: no bootstrap at a termination
 
 
 def test_timeouts_as_terminals_stores_a_truncation_as_a_terminal(tmp_path):
@@ -110,7 +117,7 @@ def test_timeouts_as_terminals_stores_a_truncation_as_a_terminal(tmp_path):
     s.collector.collect(s.agent, s.buffer, 12)
     np.testing.assert_array_equal(s.buffer.terminations[:12].numpy(), [0, 0, 0, 0, 1] * 2 + [0, 0])
     b = s.buffer.gather(torch.tensor([4]))
-    torch.testing.assert_close(s.agent.td_target(b), b.rewards.T)  # y = r: old gym's done
+    torch.testing.assert_close(target(s.agent, b), b.rewards.T)  # y = r: old gym's done
     run = OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=20, eval_every=0, checkpoint_every=0,
                           eval_episodes=1, overrides=TINY_DQN, timeouts_as_terminals=True)
     rec = train_online(run, tmp_path / "t", progress=False)[0]
@@ -203,12 +210,12 @@ def test_bad_input(algo, env_id, kw, match):
 @pytest.mark.parametrize(
     "algo,env_id,kw",
     [
-        ("td3", "Hopper-v5", {"reward_shift": -1.0}),
+        ("td3", "Hopper-v5", {"shifts": (-1.0,)}),
         ("ensemble-td3", "Hopper-v5", {}),
         ("bootstrapped-td3", "Hopper-v5", {}),
         ("rrs", "Hopper-v5", {}),
-        ("dqn", "MountainCar-v0", {"shift": -0.5}),
-        ("rnd", "MiniGrid-Empty-Random-6x6-v0", {"shift": -1.0}),
+        ("dqn", "MountainCar-v0", {"shifts": (-0.5,)}),
+        ("rnd", "MiniGrid-Empty-Random-6x6-v0", {"shift": -1.0}),  # the older spelling of shifts=(b,)
     ],
 )
 def test_short_run_of_each_algorithm(tmp_path, algo, env_id, kw):
@@ -227,6 +234,9 @@ def test_short_run_of_each_algorithm(tmp_path, algo, env_id, kw):
     expected_shifts = {"td3": (-1.0,), "rrs": (-0.5, 0.0, 0.5), "dqn": (-0.5,), "rnd": (-1.0,)}.get(algo, (0.0, 0.0, 0.0))
     assert rec.shifts == expected_shifts
     assert rec.shift == (expected_shifts[0] if algo in ("td3", "dqn", "rnd") else None)
+    # the Config's shifts as given (rrs: its default grid is derived from shift_range); the record's are the values
+    assert rec.algo_config["shifts"] == (list(expected_shifts) if algo in ("td3", "dqn", "rnd") else None)
+    assert rec.trainer_config["batch_size"] == rec.algo_config["batch_size"] == 16  # one batch size
     import csv
 
     rows = list(csv.DictReader(open(tmp_path / "log.csv")))
@@ -306,8 +316,13 @@ def test_cli_online_run_and_errors(tmp_path, capsys):
         (["--algo", "dqn", "--env", "Hopper-v5"], "discrete"),
         (["--algo", "rrs", "--env", "Hopper-v5", "--num-critics", "0"], "num_critics"),
         (["--algo", "rrs", "--env", "Hopper-v5", "--num-critics", "3", "--shifts=0,1"], "shifts has 2 values"),
-        (["--algo", "dqn", "--env", "MountainCar-v0", "--shifts=0,1"], "--shifts applies to rrs"),
-        (["--algo", "rrs", "--env", "Hopper-v5", "--reward-shift", "1"], "--reward-shift applies to td3"),
+        (["--algo", "dqn", "--env", "MountainCar-v0", "--shifts=0,1"], "drives one policy"),
+        (["--algo", "td3", "--env", "Hopper-v5", "--shifts=0,1"], "one critic pair"),
+        (["--algo", "ensemble-td3", "--env", "Hopper-v5", "--shifts=1"], "raw reward"),
+        (["--algo", "td3", "--env", "Hopper-v5", "--reward-shift", "1", "--shifts=2"], "give the shifts once"),
+        (["--algo", "dqn", "--env", "MountainCar-v0", "--shift", "0,1"], "--shift takes one shift"),
+        (["--algo", "dqn", "--env", "MountainCar-v0", "--num-critics", "3"], "no option num_critics"),
+        (["--algo", "dqn", "--env", "MountainCar-v0", "--batch-size", "8", "--set", "batch_size=9"], "disagrees"),
         (["--algo", "dqn", "--env", "NoSuchEnv-v0"], "unknown environment id"),
     ]:
         rc, _, err = run_cli(["online", *argv, "--steps", "10", "--out", str(tmp_path / "x")], capsys)
@@ -321,8 +336,9 @@ def test_cli_online_run_and_errors(tmp_path, capsys):
         (["--algo", "td3", "--eval-every", "-5"], "eval_every"),
         (["--algo", "td3", "--checkpoint-every", "-1"], "checkpoint_every"),
         (["--algo", "td3", "--log-every", "0"], "log_every"),
-        (["--algo", "ensemble-td3", "--shift-range", "1.0"], "--shift-range applies to rrs"),
-        (["--algo", "bootstrapped-td3", "--shift-range", "1.0"], "--shift-range applies to rrs"),
+        (["--algo", "ensemble-td3", "--shift-range", "1.0"], "shift_range applies to rrs"),
+        (["--algo", "bootstrapped-td3", "--shift-range", "1.0"], "shift_range applies to rrs"),
+        (["--algo", "td3", "--switch-every", "10"], "switch_every applies"),
         (["--algo", "rrs", "--shifts=0,1", "--shift-range", "1.0"], "not both"),
     ],
 )
@@ -353,10 +369,11 @@ def test_trainer_schedule_follows_the_algorithm():
     from offshift.online import trainer_config
 
     td = trainer_config(OnlineRunConfig(algo="td3", env_id="Hopper-v5", steps=30_000), make_config("td3"))
-    assert (td.steps, td.env_steps_per_step, td.update_after, td.batch_size) == (30_000, 1, 25_000, 256)
+    assert (td.steps, td.env_steps_per_step, td.update_after) == (30_000, 1, 25_000)
     cl = make_config("dqn", preset="cleanrl")  # one update per 10 env steps, learning starts at 10k
     t = trainer_config(OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=50_000, eval_every=5000), cl)
-    assert (t.steps, t.env_steps_per_step, t.update_after, t.batch_size, t.eval_every) == (5000, 10, 1000, 128, 500)
+    assert (t.steps, t.env_steps_per_step, t.update_after, t.eval_every) == (5000, 10, 1000, 500)
+    assert "batch_size" not in {f.name for f in dataclasses.fields(t)}  # the batch size is the algorithm config's
     with pytest.raises(ConfigError, match="multiple of"):
         trainer_config(OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=1005), cl)
 
@@ -394,3 +411,45 @@ def test_a_replay_buffer_that_cannot_fit_in_memory_is_refused_before_allocating(
                             "--buffer-size", "100000000000", "--out", "/tmp/never-written"], capsys)
     assert code == 2 and "the replay buffer (100,000,000,000 rows" in err and "GiB" in err
     assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("algo,env_id", [("td3", "Hopper-v5"), ("dqn", "MountainCar-v0")])
+def test_a_checkpoint_in_the_older_agent_layout_is_refused_with_a_checkpoint_error(tmp_path, capsys, algo, env_id):
+    """Before the shared contract TD3 and DQN wrote flat agent states (total_it / updates, actor_opt / opt,
+    noise_gen); resuming one fails with CheckpointError naming the file, never a traceback."""
+    base = TINY_DQN if algo == "dqn" else TINY_TD3
+    run = OnlineRunConfig(algo=algo, env_id=env_id, steps=40, overrides=base, eval_every=0, eval_episodes=1,
+                          checkpoint_every=20, buffer_size=100)
+    train_online(run, tmp_path, progress=False)
+    _, path = list_checkpoints(tmp_path)[-1]
+    state = torch.load(path, weights_only=True)
+    new = state["agent"]
+    if algo == "td3":
+        old = {**new["modules"], "actor_opt": new["optimizers"]["actor"], "critic_opt": new["optimizers"]["critic"],
+               "noise_gen": new["generator"], "draw_gen": new["switch_generator"], "total_it": new["num_updates"],
+               "driver": new["driver"], "last_switch": new["last_switch"], "last_actor_loss": new["last_actor_loss"]}
+    else:
+        old = {**new["modules"], "opt": new["optimizers"]["q"], "generator": new["generator"],
+               "updates": new["num_updates"], "epsilon": new["epsilon"]}
+    torch.save({**state, "agent": old}, path)
+    with pytest.raises(CheckpointError, match=f"{path.name}: checkpoint does not fit this run .*older layout"):
+        train_online(dataclasses.replace(run, steps=60), tmp_path, progress=False, resume=True)
+
+
+@pytest.mark.parametrize("algo,values", [("td3", (-5.0,)), ("rrs", (-1.0, 0.0, 2.0)), ("dqn", (-0.5,)), ("rnd", (-1.5,))])
+def test_cli_online_shifts_is_the_configs_shifts_for_every_algorithm(algo, values):
+    from offshift.algos.registry import make_config
+    from offshift.cli import build_parser
+    from offshift.commands._shared import canonical_command
+    from offshift.commands.online import overrides
+
+    def parse(*flags):
+        return build_parser().parse_args(["online", "--algo", algo, "--env", "E-v0", "--steps", "1", "--out", "o", *flags])
+
+    text = ",".join(f"{b:g}" for b in values)
+    args = parse(f"--shifts={text}")
+    assert make_config(algo, **overrides(args)).reward_shifts == values
+    if len(values) == 1:  # the hidden older spellings take one shift and mean --shifts B
+        for alias in ("--shift", "--reward-shift"):
+            old = parse(alias, text)
+            assert overrides(old) == overrides(args) and canonical_command(old, "online") == canonical_command(args, "online")

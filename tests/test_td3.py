@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from offshift.algos import common as C
 from offshift.algos import td3
 from offshift.algos.registry import Spaces, make_config
 from offshift.buffer import Batch
@@ -20,6 +21,11 @@ SMALL = dict(hidden=(16, 16))
 def agent(variant="td3", seed=0, **kw):
     cfg = make_config(variant, **{**SMALL, **kw})
     return td3.make(cfg, SPACES, seed=seed)
+
+
+def target(a, b):
+    """``a.td_target`` on a Batch: its reward columns ``[K, B]``, next observations and ``1 - terminations``."""
+    return a.td_target(b.rewards.T, b.next_observations, 1.0 - b.terminations)
 
 
 def batch(K=1, B=32, seed=0, masks=False, terminal=0.25):
@@ -40,14 +46,19 @@ def test_defaults_are_the_authors():
     assert (c.hidden, c.actor_lr, c.critic_lr, c.batch_size, c.gamma, c.tau) == ((256, 256), 3e-4, 3e-4, 256, 0.99, 0.005)
     assert (c.policy_noise, c.noise_clip, c.policy_delay, c.exploration_noise) == (0.2, 0.5, 2, 0.1)
     assert c.start_steps == 25_000 and isinstance(c.start_steps, int)
-    assert c.K == 1 and c.reward_shifts == (0.0,)
+    assert c.K == 1 and c.reward_shifts == (0.0,) and c.shifts is None
 
 
 def test_registry_names_set_the_variant():
     assert make_config("rrs").variant == "rrs" and make_config("rrs").reward_shifts == (-0.5, 0.0, 0.5)
     assert make_config("ensemble-td3").reward_shifts == (0.0, 0.0, 0.0)
     assert make_config("bootstrapped-td3").K == 3
-    assert make_config("td3", reward_shift=-5.0).reward_shifts == (-5.0,)
+    assert make_config("td3", shifts=(-5.0,)).reward_shifts == (-5.0,)
+    # the older spellings of one shift: shifts=(b,), in make_config and in the Config
+    assert make_config("td3", reward_shift=-5.0) == make_config("td3", shift=-5.0) == td3.Config(reward_shift=-5.0)
+    assert td3.Config(reward_shift=-5.0).shifts == (-5.0,)
+    with pytest.raises(ConfigError, match="variant"):
+        make_config("td3", variant="rrs")  # a name implies its variant
     assert make_config("td3", preset="small").start_steps == 1000
     with pytest.raises(ConfigError, match="no option"):
         make_config("td3", no_such_field=1)
@@ -72,12 +83,19 @@ def test_rrs_shift_grids_match_the_paper():
         (dict(variant="ensemble-td3", num_critics=-1), "num_critics"),
         (dict(variant="rrs", num_critics=3, shifts=(0.0, 1.0)), "shifts has 2 values but num_critics"),
         (dict(variant="rrs", shifts=()), "shifts"),
-        (dict(variant="ensemble-td3", shifts=(0.0, 1.0)), "rrs only"),
-        (dict(variant="rrs", reward_shift=1.0), "td3 only"),
+        (dict(variant="ensemble-td3", shifts=(0.0, 1.0)), "raw reward"),
+        (dict(variant="bootstrapped-td3", shifts=(0.0,)), "raw reward"),
+        (dict(variant="td3", shifts=(0.0, 1.0)), "one critic pair"),
+        (dict(variant="td3", shifts=(float("nan"),)), "finite"),
+        (dict(variant="td3", shifts=(1.0,), reward_shift=1.0), "not both"),
+        (dict(variant="rrs", shifts=(0.0, 1.0), shift_range=1.0), "not both"),
+        (dict(variant="ensemble-td3", shift_range=1.0), "shift_range applies to rrs"),
+        (dict(variant="td3", switch_every=10), "switch_every applies"),
+        (dict(variant="rrs", mask_prob=0.3), "mask_prob applies to bootstrapped-td3"),
         (dict(variant="td3", num_critics=2), "num_critics must be 1"),
         (dict(variant="sac"), "variant"),
         (dict(gamma=1.0), "gamma"),
-        (dict(tau=0.0), "tau"),
+        (dict(tau=1.5), "tau"),
         (dict(hidden=()), "hidden"),
         (dict(mask_prob=0.0), "mask_prob"),
         (dict(start_steps=-1), "start_steps"),
@@ -112,7 +130,7 @@ def test_rrs_critic_k_target_uses_b_k():
     b = batch(K=1)
     raw = b.rewards[:, 0]
     b = Batch(b.observations, b.actions, raw[:, None] + shifts[None, :], b.next_observations, b.terminations)  # collector's columns
-    y = a.td_target(b)  # [K, B]
+    y = target(a, b)  # [K, B]
     with torch.no_grad():
         a_next = _hand_q(a.actor_target, 0, b.next_observations)
         a_next = a.action_low + (a.action_high - a.action_low) * (torch.tanh(a_next) + 1) / 2
@@ -128,7 +146,7 @@ def test_rrs_critic_k_target_uses_b_k():
             ((_hand_q(a.critic, j * K + k, xa)[:, 0] - y[k]) ** 2).mean() for k in range(K) for j in range(2)
         )
     metrics = a.update(b)
-    torch.testing.assert_close(metrics["critic_loss"] * K, loss, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(metrics["critic_loss"].sum(), loss, rtol=1e-5, atol=1e-6)
 
 
 def test_identical_pairs_differ_exactly_by_their_shift():
@@ -143,25 +161,26 @@ def test_identical_pairs_differ_exactly_by_their_shift():
     b = batch(K=1)
     shifts = torch.tensor(a.reward_shifts)
     b = Batch(b.observations, b.actions, b.rewards + shifts[None, :], b.next_observations, b.terminations)
-    y = a.td_target(b)
+    y = target(a, b)
     torch.testing.assert_close(y - y[:1], (shifts - shifts[0])[:, None].expand_as(y), rtol=0, atol=1e-6)
 
 
 def test_termination_stops_bootstrapping_truncation_does_not():
     a = agent("td3")
     b = batch(K=1, terminal=0.0)
-    y_cont = a.td_target(b)
+    y_cont = target(a, b)
     term = Batch(b.observations, b.actions, b.rewards, b.next_observations, torch.ones(32))
-    torch.testing.assert_close(a.td_target(term)[0], b.rewards[:, 0])  # y = r exactly
+    torch.testing.assert_close(target(a, term)[0], b.rewards[:, 0])  # y = r exactly
     assert (y_cont[0] - b.rewards[:, 0]).abs().min() > 0  # a truncated (non-terminal) row bootstraps
 
 
-def test_member_forward_matches_full_forward():
+def test_member_slice_forward_matches_full_forward():
+    """The actor loss reads one critic through common.mlp_forward's member slice (detached weights)."""
     a = agent("rrs")
     x = torch.randn(1, 7, 7)
     full = a.critic(x.expand(2 * a.K, -1, -1))
     for k in range(2 * a.K):
-        torch.testing.assert_close(td3._member_forward(a.critic, x, slice(k, k + 1))[0], full[k])
+        torch.testing.assert_close(C.mlp_forward(a.critic, x, detach_params=True, members=slice(k, k + 1))[0], full[k])
 
 
 @pytest.mark.parametrize("variant", td3.VARIANTS)
@@ -291,3 +310,17 @@ def test_init_offsets_shift_both_twins_of_each_pair():
     torch.testing.assert_close(diff, torch.tensor([1.0, -2.0, 3.0, 1.0, -2.0, 3.0])[:, None].expand(6, 4))
     with pytest.raises(ConfigError, match="init_offsets"):
         td3.make(make_config("rrs", **SMALL), SPACES, init_offsets=torch.zeros(2))
+
+
+def test_export_reads_the_actor_of_the_shared_and_of_the_older_state_layout(tmp_path):
+    from offshift.policies import actor_layers
+
+    a = agent("td3")
+    torch.save({"agent": a.state_dict()}, tmp_path / "shared.pt")  # networks under "modules"
+    torch.save({"agent": {"actor": a.actor.state_dict()}}, tmp_path / "older.pt")  # checkpoints before it
+    for name in ("shared.pt", "older.pt"):
+        layers = actor_layers(tmp_path / name)
+        assert len(layers) == len(a.actor.layers)
+        for (w, b), layer in zip(layers, a.actor.layers):
+            np.testing.assert_array_equal(w, layer.weight[0].detach().numpy())
+            np.testing.assert_array_equal(b, layer.bias[0, 0].detach().numpy())

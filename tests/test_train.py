@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import torch
 
+from offshift.algos.registry import AlgorithmSpec
 from offshift.buffer import Buffer
 from offshift.data.transitions import DatasetMeta, Transitions, episode_starts_from_flags
 from offshift.errors import CheckpointError, ConfigError, TrainingError
@@ -44,7 +45,8 @@ class TinyConfig:
     hidden: tuple[int, ...] = (16,)
     lr: float = 1e-2
     gamma: float = 0.9
-    batch_size: int = 32
+    batch_size: int = 16
+    """The Trainer samples this many rows (the batch size is the algorithm config's)."""
     noise: float = 0.1
     nan_at: int = 0
     """Make the critic loss NaN at this update (1-based); 0 = never."""
@@ -125,8 +127,10 @@ def make_tiny(config, spaces, *, members, seed, device, init_offsets=None):
     return TinyAgent(config, spaces, members=members, seed=seed, device=device, init_offsets=init_offsets)
 
 
-TINY = types.SimpleNamespace(
-    __name__="tiny", Config=TinyConfig, PRESETS={"paper": {}, "small": {"hidden": (8,)}}, make=make_tiny
+TINY = AlgorithmSpec(
+    name="tiny", kind="offline", action_space="continuous",
+    module=types.SimpleNamespace(__name__="tiny", Config=TinyConfig, PRESETS={"paper": {}, "small": {"hidden": (8,)}},
+                                 make=make_tiny),
 )
 
 
@@ -164,7 +168,7 @@ def data():
 
 
 def run_config(steps=40, shifts=(0.0,), **kw) -> OfflineRunConfig:
-    tkw = dict(steps=steps, batch_size=16, seed=1, eval_every=20, eval_episodes=2, checkpoint_every=10, log_every=5)
+    tkw = dict(steps=steps, seed=1, eval_every=20, eval_episodes=2, checkpoint_every=10, log_every=5)
     tkw.update(kw.pop("trainer", {}))
     return OfflineRunConfig(
         algo="tiny",
@@ -177,7 +181,7 @@ def run_config(steps=40, shifts=(0.0,), **kw) -> OfflineRunConfig:
 
 
 def train(data, out, config, **kw):
-    return train_offline(config, out, data=data, module=TINY, progress=False, **kw)
+    return train_offline(config, out, data=data, spec=TINY, progress=False, **kw)
 
 
 def agent_state(out, step):
@@ -465,9 +469,24 @@ def test_online_collector_path_and_exact_resume(tmp_path):
 
 def test_trainer_config_hash_fields():
     cfg = TrainerConfig(steps=10)
-    d = cfg.numbers_dict()
+    d = cfg.numbers_dict(batch_size=32)
     assert "log_every" not in d and "checkpoint_every" not in d and d["steps"] == 10
-    assert set(d) | set(TrainerConfig.BOOKKEEPING) == {f.name for f in dataclasses.fields(TrainerConfig)}
+    # the hash covers the batch size the run samples, which the algorithm config owns
+    assert "batch_size" not in {f.name for f in dataclasses.fields(TrainerConfig)} and d["batch_size"] == 32
+    assert set(d) | set(TrainerConfig.BOOKKEEPING) == {f.name for f in dataclasses.fields(TrainerConfig)} | {"batch_size"}
+
+
+def test_trainer_batch_size_is_the_runners_and_a_hand_driven_one_may_not_disagree(tmp_path):
+    from offshift.train import _one_batch_size
+
+    assert _one_batch_size(64, None) == 64 and _one_batch_size(None, 8) == 8 and _one_batch_size(8, 8) == 8
+    assert TrainerConfig(steps=1, batch_size=8).hand_batch_size == 8 and TrainerConfig(steps=1).hand_batch_size is None
+    with pytest.raises(ConfigError, match="disagrees"):
+        _one_batch_size(64, 8)
+    with pytest.raises(ConfigError, match="needs a batch size"):
+        _one_batch_size(None, None)
+    with pytest.raises(ConfigError, match="batch_size"):
+        TrainerConfig(steps=1, batch_size=0)
 
 
 def test_resume_with_more_steps_extends_the_run_exactly(data, tmp_path):
@@ -487,14 +506,13 @@ def test_evaluation_depends_on_the_parameters_not_on_earlier_evaluations(data, t
     would depend on the other members' episode lengths (the b = 0 member of a plain and of an
     absorbing sweep, bit-identical in training, scored differently from the second evaluation
     on). Every evaluation starts from the act-noise state that training left."""
-    from offshift.algos import bcq
-
-    nets = dict(actor_hidden=(8,), critic_hidden=(8,), vae_hidden=(8,), num_sampled_actions=2, num_eval_actions=4)
+    nets = dict(actor_hidden=(8,), critic_hidden=(8,), vae_hidden=(8,), num_sampled_actions=2, num_eval_actions=4,
+                batch_size=16)
 
     def run(out, eval_every):
         trainer = {"eval_every": eval_every, "checkpoint_every": 0, "log_every": 3}
         config = dataclasses.replace(run_config(steps=6, trainer=trainer), algo="bcq", overrides=nets)
-        return train_offline(config, out, data=data, module=bcq, progress=False)
+        return train_offline(config, out, data=data, progress=False)
 
     every, last = run(tmp_path / "every", 2), run(tmp_path / "last", 0)
     assert [p.step for p in every[0].curve] == [2, 4, 6] and [p.step for p in last[0].curve] == [6]

@@ -47,7 +47,8 @@ class OnlineAgent(Agent, Protocol):
 
     The collector drives one policy (``num_policies == 1``) in one env and writes each
     transition into the buffer with ``members`` reward columns, column m relabeled once with
-    ``reward_shifts[m]`` (``k*r + b``), plus ``num_masks`` bootstrap-mask columns.
+    ``reward_shifts[m]`` (``k*r + b``; the config's ``shifts`` with its defaults filled in),
+    plus ``num_masks`` bootstrap-mask columns.
     """
 
     reward_shifts: tuple[float, ...]
@@ -57,6 +58,11 @@ class OnlineAgent(Agent, Protocol):
 
     def explore(self, observation: torch.Tensor, *, step: int) -> torch.Tensor:
         """One exploratory action ``[*act]`` for one observation ``[*obs]`` at global env step ``step``."""
+        ...
+
+    def insert_bonus(self, observation: torch.Tensor, next_observation: torch.Tensor) -> float:
+        """An intrinsic reward stored with the transition ``(s, s')`` at insert, added to every
+        reward column after the relabel (RND as the release computes it; 0 for the others)."""
         ...
 
     def end_episode(self, *, step: int) -> None:

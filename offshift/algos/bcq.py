@@ -317,11 +317,13 @@ class BCQ:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         C.load_agent_state(self, "bcq", state)
 
+
 def make(
-    config: Config, spaces: Spaces, *, members: int, seed: int, device: str | torch.device = "cpu",
-    init_offsets: torch.Tensor | None = None, dtype: torch.dtype = torch.float32,
+    config: Config, spaces: Spaces, *, members: int | None = None, seed: int = 0, device: str | torch.device = "cpu",
+    init_offsets: torch.Tensor | None = None, dtype: torch.dtype | None = None,
 ) -> BCQ:
-    """Build ``members`` BCQ agents; ``init_offsets [M]`` is added to every critic's output bias."""
+    """Build ``members`` (None: 1) BCQ agents; ``init_offsets [M]`` is added to every critic's output bias."""
+    members = 1 if members is None else members
     C.check_make_args("bcq", spaces, members, init_offsets)
     return BCQ(config, spaces, members=members, seed=seed, device=torch.device(device),
-               init_offsets=init_offsets, dtype=dtype)
+               init_offsets=init_offsets, dtype=C.resolve_dtype(dtype))

@@ -1,4 +1,4 @@
-"""Pieces BCQ and CQL share (and the online TD3 family can reuse).
+"""Pieces every algorithm shares (BCQ, CQL, the TD3 family, DQN/RND).
 
 * twin critics as one :class:`~offshift.nets.VectorizedMLP` with ``2*M`` members, laid out
   ``[Q1 of members 0..M-1, Q2 of members 0..M-1]`` so that ``q.view(2, M, rows)`` splits
@@ -9,6 +9,13 @@
   loss needs dQ/da, not dQ/dtheta: skipping the critic's weight gradients is free speed)
   and a slice of the member axis (BCQ's actor uses Q1 only);
 * generators, optimizers, init offsets, state-dict helpers.
+
+The contract every algorithm module keeps (the registry, :mod:`offshift.algos.registry`,
+names the module): ``Config`` (frozen, kw-only, validated with the ``check_*`` helpers
+below), ``PRESETS`` and ``make(config, spaces, *, members=None, seed=0, device="cpu",
+init_offsets=None, dtype=None)``. The agent counts its updates in ``num_updates``, names its
+optimizers ``<network>_optimizer``, draws its training noise from ``generator`` and lists
+its networks, optimizers and generators for :func:`agent_state`.
 
 Member axis and common random numbers: every member is built from generators seeded alike
 (``member_generators(..., shared=True)``), and all noise an update needs is drawn once with
@@ -36,8 +43,9 @@ STREAM_ACTOR = 1
 STREAM_CRITIC_1 = 2
 STREAM_CRITIC_2 = 3
 STREAM_VAE = 4
-STREAM_UPDATE = 101  # the agent's noise during update
+STREAM_UPDATE = 101  # the agent's training noise: update (and exploration, for the online agents)
 STREAM_ACT = 102  # the agent's noise in act(): evaluation never perturbs training
+STREAM_SWITCH = 103  # the TD3 family's switch rule (which critic pair drives, which head acts)
 
 # rlkit TanhGaussianPolicy (aviralkumar2907/CQL d4rl/rlkit/torch/sac/policies.py)
 LOG_STD_MIN = -5.0
@@ -72,16 +80,39 @@ def check_int(name: str, value: int, *, minimum: int) -> None:
         raise ConfigError(f"{name} must be an int >= {minimum}, got {value!r}")
 
 
-def check_make_args(algo: str, spaces: Spaces, members: int, init_offsets: torch.Tensor | None) -> None:
-    if spaces.discrete:
-        raise ConfigError(f"{algo} needs a continuous (Box) action space; this dataset's actions are discrete")
-    if spaces.action_high is None or spaces.action_low is None:
-        raise ConfigError(f"{algo} needs the action bounds (Spaces.action_low/action_high)")
-    if any(abs(lo + hi) > 1e-6 for lo, hi in zip(spaces.action_low, spaces.action_high)):
-        raise ConfigError(f"{algo} assumes symmetric action bounds [-k, k], got {spaces.action_low}..{spaces.action_high}")
+def check_make_args(
+    algo: str, spaces: Spaces, members: int, init_offsets: torch.Tensor | None, *,
+    discrete: bool = False, symmetric: bool = True,
+) -> None:
+    """What every ``make()`` checks: the action space the algorithm needs (``discrete`` or a
+    bounded Box, ``symmetric`` ``[-k, k]`` where its actor assumes it), ``members >= 1`` and
+    ``init_offsets`` of shape ``[members]``."""
+    if discrete and not spaces.discrete:
+        raise ConfigError(f"{algo} needs a discrete action space; this one is continuous ({spaces.action_dim}-dimensional)")
+    if not discrete:
+        if spaces.discrete:
+            raise ConfigError(f"{algo} needs a continuous (Box) action space; this one has {spaces.action_dim} discrete actions")
+        if spaces.action_high is None or spaces.action_low is None:
+            raise ConfigError(f"{algo} needs the action bounds (Spaces.action_low/action_high)")
+        if symmetric and any(abs(lo + hi) > 1e-6 for lo, hi in zip(spaces.action_low, spaces.action_high)):
+            raise ConfigError(f"{algo} assumes symmetric action bounds [-k, k], got {spaces.action_low}..{spaces.action_high}")
     check_int("members", members, minimum=1)
     if init_offsets is not None and tuple(torch.as_tensor(init_offsets).shape) != (members,):
         raise ConfigError(f"init_offsets must have shape [members]=[{members}], got {tuple(init_offsets.shape)}")
+
+
+def resolve_members(algo: str, members: int | None, implied: int) -> int:
+    """``make(members=...)``: None means the config's own count ``implied``; another count is refused."""
+    if members is None:
+        return implied
+    if members != implied:
+        raise ConfigError(f"'{algo}' has {implied} member(s) by its config (one per shift / critic pair); members={members} disagrees")
+    return members
+
+
+def resolve_dtype(dtype: torch.dtype | None) -> torch.dtype:
+    """``make(dtype=None)``: torch's default dtype (float32 unless a caller changed it)."""
+    return torch.get_default_dtype() if dtype is None else dtype
 
 
 # -- randomness ---------------------------------------------------------------------------
@@ -104,13 +135,15 @@ def uniform(shape: Sequence[int], low: float, high: float, g: torch.Generator, l
 # -- networks -----------------------------------------------------------------------------
 def make_mlp(
     in_dim: int, hidden: Sequence[int], out_dim: int, members: int, *, seed: int, stream: int,
-    init: str = "torch", init_w: float = 3e-3,
+    init: str = "torch", init_w: float = 3e-3, shared: bool = True,
 ) -> VectorizedMLP:
-    """``members`` identical MLPs (shared seeding): member m equals the single run's network.
+    """``members`` MLPs drawn from one stream of the run seed.
 
+    ``shared`` (default): identical members (shared seeding), member m equals the single run's
+    network -- a paired shift sweep. Otherwise each member draws its own weights (an ensemble).
     ``init``/``init_w``: the scheme of :class:`~offshift.nets.VectorizedMLP` (default ``nn.Linear``'s).
     """
-    gens = member_generators(seed, members, shared=True, stream=stream)
+    gens = member_generators(seed, members, shared=shared, stream=stream)
     return VectorizedMLP(in_dim, hidden, out_dim, members, gens, init=init, init_w=init_w)
 
 
@@ -121,11 +154,22 @@ RLKIT_POLICY_INIT_W = 1e-3
 
 
 def make_twin_critic(
-    in_dim: int, hidden: Sequence[int], members: int, *, seed: int, init: str = "torch"
+    in_dim: int, hidden: Sequence[int], members: int, *, seed: int, init: str = "torch",
+    ensemble_stream: int | None = None,
 ) -> VectorizedMLP:
-    """Q1 and Q2 of every member as one MLP with ``2*members`` members (Q1s first)."""
-    gens = member_generators(seed, members, shared=True, stream=STREAM_CRITIC_1)
-    gens += member_generators(seed, members, shared=True, stream=STREAM_CRITIC_2)
+    """Q1 and Q2 of every member as one MLP with ``2*members`` members (Q1s first: member
+    ``j*members + m`` is twin j of member m).
+
+    Default: the members of a twin are seeded alike (a paired sweep), Q1 from
+    ``STREAM_CRITIC_1``, Q2 from ``STREAM_CRITIC_2``. ``ensemble_stream``: all ``2*members``
+    networks drawn independently from that one stream (an ensemble of critic pairs: the TD3
+    family's K pairs).
+    """
+    if ensemble_stream is not None:
+        gens = member_generators(seed, 2 * members, shared=False, stream=ensemble_stream)
+    else:
+        gens = member_generators(seed, members, shared=True, stream=STREAM_CRITIC_1)
+        gens += member_generators(seed, members, shared=True, stream=STREAM_CRITIC_2)
     return VectorizedMLP(in_dim, hidden, 1, 2 * members, gens, init=init, init_w=RLKIT_CRITIC_INIT_W)
 
 
@@ -260,19 +304,25 @@ def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
-def batch_tensors(batch: Batch, dtype: torch.dtype, device: torch.device, members: int) -> tuple[torch.Tensor, ...]:
-    """``(obs [B,O], actions [B,A], rewards [M,B], next_obs [B,O], not_done [B])`` in the agent's dtype."""
+def batch_tensors(
+    batch: Batch, dtype: torch.dtype, device: torch.device, members: int, *, action_dtype: torch.dtype | None = None
+) -> tuple[torch.Tensor, ...]:
+    """``(obs [B,O], actions [B,A] or [B], rewards [M,B], next_obs [B,O], not_done [B])`` in the agent's dtype.
+
+    ``action_dtype``: the actions' dtype when it is not the agent's (discrete actions: ``torch.long``).
+    """
     rewards = batch.rewards
     if rewards.dim() != 2 or rewards.shape[1] != members:
         raise ValueError(f"Batch.rewards must be [B, members]=[B, {members}], got {tuple(rewards.shape)}")
 
-    def cast(t: torch.Tensor) -> torch.Tensor:
-        return t.to(device=device, dtype=dtype, non_blocking=True)
+    def cast(t: torch.Tensor, to: torch.dtype = dtype) -> torch.Tensor:
+        return t.to(device=device, dtype=to, non_blocking=True)
 
     b = batch.observations.shape[0]
     obs = cast(batch.observations).reshape(b, -1)
     next_obs = cast(batch.next_observations).reshape(b, -1)
-    return obs, cast(batch.actions), cast(rewards).T, next_obs, 1.0 - cast(batch.terminations)
+    actions = cast(batch.actions, action_dtype or dtype)
+    return obs, actions, cast(rewards).T, next_obs, 1.0 - cast(batch.terminations)
 
 
 def maybe_compile(fn: F_, enabled: bool) -> F_:
@@ -288,36 +338,50 @@ def config_state(config: Any) -> dict[str, Any]:
 
 
 def check_state_owner(state: Mapping[str, Any], algo: str, members: int) -> None:
-    """Refuse a state dict written by another algorithm or member count."""
+    """Refuse a state dict written by another algorithm or member count, or in an older layout."""
+    if "algo" not in state:
+        raise ValueError(f"the {algo} agent state has an older layout (no owner fields: written before the "
+                         "algorithms shared one state format); resume it with the offshift version that wrote it")
     if state.get("algo") != algo or state.get("members") != members:
         raise ValueError(f"state is for algo={state.get('algo')!r} members={state.get('members')}, "
                          f"not {algo} members={members}")
 
 
+def _generators(agent: Any) -> dict[str, torch.Generator]:
+    """``agent._generators()`` where the agent lists its own, else ``generator`` and ``act_generator``."""
+    listed = getattr(agent, "_generators", None)
+    if listed is not None:
+        return dict(listed())
+    return {"generator": agent.generator, "act_generator": agent.act_generator}
+
+
 def agent_state(agent: Any, algo: str) -> dict[str, Any]:
-    """The state both offline agents share: owner, config, ``agent._modules()``,
-    ``agent._optimizers()``, both generators and the update count."""
-    return {
+    """The state every agent shares: owner, config, ``agent._modules()``, ``agent._optimizers()``,
+    its generators (each under its own name) and the update count ``num_updates``. An agent
+    adds what only it has (CQL's log-alphas, the TD3 family's switch state) to the result."""
+    state = {
         "algo": algo,
         "members": agent.members,
         "config": config_state(agent.config),
         "modules": {k: v.state_dict() for k, v in agent._modules().items()},
         "optimizers": {k: v.state_dict() for k, v in agent._optimizers().items()},
-        "generator": generator_state(agent.generator),
-        "act_generator": generator_state(agent.act_generator),
-        "num_updates": agent.num_updates,
     }
+    state.update({k: generator_state(g) for k, g in _generators(agent).items()})
+    state["num_updates"] = agent.num_updates
+    return state
 
 
 def load_agent_state(agent: Any, algo: str, state: Mapping[str, Any]) -> None:
-    """Inverse of :func:`agent_state` (refuses another algorithm's or member count's state)."""
+    """Inverse of :func:`agent_state`: refuses (``ValueError``) another algorithm's or member
+    count's state, and a state of an older layout (``KeyError``; the Trainer turns both into a
+    :class:`~offshift.errors.CheckpointError` naming the file)."""
     check_state_owner(state, algo, agent.members)
     for k, mod in agent._modules().items():
         mod.load_state_dict(state["modules"][k])
     for k, opt in agent._optimizers().items():
         opt.load_state_dict(state["optimizers"][k])
-    set_generator_state(agent.generator, state["generator"])
-    set_generator_state(agent.act_generator, state["act_generator"])
+    for k, g in _generators(agent).items():
+        set_generator_state(g, state[k])
     agent.num_updates = int(state["num_updates"])
 
 

@@ -193,10 +193,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
-# Warm-ups counted in updates, each with its budget-fraction field (or None): offshift train
-# resolves the fraction against --steps and refuses a budget that ends inside the warm-up.
-WARMUP_FIELDS: dict[str, str | None] = {"policy_eval_start": "policy_eval_fraction"}
-
 
 # -- pure loss helpers --------------------------------------------------------------------
 def policy_terms(
@@ -452,11 +448,13 @@ class CQL:
             self.log_alpha.copy_(state["log_alpha"])
             self.log_alpha_prime.copy_(state["log_alpha_prime"])
 
+
 def make(
-    config: Config, spaces: Spaces, *, members: int, seed: int, device: str | torch.device = "cpu",
-    init_offsets: torch.Tensor | None = None, dtype: torch.dtype = torch.float32,
+    config: Config, spaces: Spaces, *, members: int | None = None, seed: int = 0, device: str | torch.device = "cpu",
+    init_offsets: torch.Tensor | None = None, dtype: torch.dtype | None = None,
 ) -> CQL:
-    """Build ``members`` CQL agents; ``init_offsets [M]`` is added to every critic's output bias."""
+    """Build ``members`` (None: 1) CQL agents; ``init_offsets [M]`` is added to every critic's output bias."""
+    members = 1 if members is None else members
     C.check_make_args("cql", spaces, members, init_offsets)
     return CQL(config, spaces, members=members, seed=seed, device=torch.device(device),
-               init_offsets=init_offsets, dtype=dtype)
+               init_offsets=init_offsets, dtype=C.resolve_dtype(dtype))

@@ -6,9 +6,9 @@ their release holarissun/RewardShifting ``Exploration-RND/``)::
 
     y = r_b + gamma * (1 - terminated) * max_a' Q'(s', a'),     L = huber(Q(s, a) - y)
 
-``r_b = r + shift`` is reward column m of the batch, written once at insert by the
-collector (``--shift -0.5`` is the paper's "DQN -0.5"). The member axis holds M Q-networks
-(one per shift of a sweep, initialised identically so that the shift is the only
+``r_b = r + b_m`` is reward column m of the batch, written once at insert by the
+collector (``--shifts=-0.5`` is the paper's "DQN -0.5"). The member axis holds M Q-networks
+(one per entry of ``shifts``, initialised identically so that the shift is the only
 difference); online collection drives M = 1.
 
 The ``paper`` preset is the release (``dqn_rnd.py`` / ``RND.py`` / ``main.py`` and the
@@ -49,6 +49,12 @@ its FourRooms episodes stop after ``--max_game_len 99`` steps (offshift: MiniGri
 Metrics: the release reports training-episode returns; run records carry those
 (``train_episodes``) next to the greedy evaluation, and ``offshift leaderboard --metric``
 chooses.
+
+Shared pieces (:mod:`offshift.algos.common`): networks from ``common.make_mlp`` (the Q-network's
+members seeded alike, streams 0, 2 and 3 of the run seed as before the shared helpers),
+forwards through ``common.mlp_forward``, optimizers ``common.adam``, the batch through
+``common.batch_tensors``, exploration noise from ``generator`` (``STREAM_UPDATE``), state dicts
+through ``common.agent_state``.
 """
 
 from __future__ import annotations
@@ -61,10 +67,10 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from offshift.algos import common as C
 from offshift.algos.registry import Spaces
 from offshift.buffer import Batch
-from offshift.errors import ConfigError
-from offshift.nets import VectorizedMLP, expand_members, member_generators, soft_update
+from offshift.nets import VectorizedMLP, soft_update
 
 LOSSES = ("huber", "mse")
 EPS_SCHEDULES = ("exponential", "linear")
@@ -73,13 +79,19 @@ RND_BONUS_TIMINGS = ("insert", "sample")
 RND_OPTIMIZERS = ("release", "corrected")
 MINIGRID_OBS = ("raw", "scaled")
 
+# Initialisation streams (kept from before the shared helpers: a seed's initial weights are
+# those of the runs already recorded).
+STREAM_Q = 0
+STREAM_RND_TARGET = 2
+STREAM_RND_PREDICTOR = 3
+
 
 @dataclass(frozen=True, kw_only=True)
 class Config:
     """DQN / DQN+RND. Defaults: the authors' release, Exploration-RND/ (module docstring)."""
 
     rnd: bool = False
-    """Add the RND intrinsic bonus to the task reward (algorithm name 'rnd')."""
+    """Add the RND intrinsic bonus to the task reward (set by the algorithm's registry name, 'rnd')."""
     hidden: tuple[int, ...] = (64,)
     """Q-network hidden widths (dqn_rnd.py QNet: fc1 in->64, fc2 64->out; DQN_RND.__init__: QNet(obs, n, 64))."""
     lr: float = 1e-3
@@ -94,7 +106,7 @@ class Config:
     """Uniform random actions and no updates for this many env steps (dqn_rnd.py run_episode: update_model() from the first step)."""
     train_frequency: int = 1
     """Env steps per update (dqn_rnd.py run_episode: one update_model() per env step)."""
-    target_tau: float = 0.05
+    tau: float = 0.05
     """Target Polyak rate per target update (dqn_rnd.py run_episode: target = 0.05*param + 0.95*target every step; 1.0 = hard copy)."""
     target_update_period: int = 1
     """Updates between target updates (release: 1)."""
@@ -108,10 +120,9 @@ class Config:
     """Exponential: time constant in env steps (dqn_rnd.py DQN_RND.__init__: decay = 200); linear: steps to reach eps_end."""
     eps_schedule: str = "exponential"
     """exponential: end + (start-end) exp(-t/decay), t = 1 at the first step (dqn_rnd.py run_episode); linear: CleanRL's linear_schedule."""
-    shift: float = 0.0
-    """Reward shift b of the single member (paper: DQN -0.5, RND -1.0, RND -1.5)."""
-    shifts: tuple[float, ...] | None = None
-    """A sweep: one member per shift (overrides shift; online collection needs one member)."""
+    shifts: tuple[float, ...] = (0.0,)
+    """Reward shift b_m of each member (paper: DQN -0.5, RND -1.0, RND -1.5); online collection
+    drives one member, more are a sweep trained side by side on the same minibatches."""
     rnd_hidden: tuple[int, ...] = (512, 512)
     """RND target/predictor hidden widths (RND.py NN: fc1 in->512, fc2 512->512; dqn_rnd.py: RND(obs, 512, 512))."""
     rnd_out: int = 512
@@ -134,45 +145,33 @@ class Config:
     """MiniGrid observation: raw flattened image (dqn_rnd.py: obs['image'].flatten()) or scaled (offshift.envs)."""
 
     def __post_init__(self) -> None:
-        for name in ("hidden", "rnd_hidden"):
-            widths = getattr(self, name)
-            if not widths or any(int(h) < 1 for h in widths):
-                raise ConfigError(f"{name} must be a non-empty tuple of positive widths, got {widths}")
-            object.__setattr__(self, name, tuple(int(h) for h in widths))
+        C.check_hidden("hidden", self.hidden)
+        C.check_hidden("rnd_hidden", self.rnd_hidden)
         for name in ("lr", "rnd_lr", "eps_decay", "rnd_bonus_clip"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+            C.check_positive(name, getattr(self, name))
         for name in ("batch_size", "buffer_size", "train_frequency", "target_update_period", "rnd_out"):
-            if int(getattr(self, name)) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.start_steps < 0:
-            raise ConfigError(f"start_steps must be >= 0, got {self.start_steps}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ConfigError(f"gamma must be in [0, 1), got {self.gamma}")
-        if not 0.0 < self.target_tau <= 1.0:
-            raise ConfigError(f"target_tau must be in (0, 1], got {self.target_tau}")
-        if not (0.0 <= self.eps_end <= 1.0 and 0.0 <= self.eps_start <= 1.0):
-            raise ConfigError(f"eps_start and eps_end must be in [0, 1], got {self.eps_start}, {self.eps_end}")
-        if self.loss not in LOSSES:
-            raise ConfigError(f"loss must be one of {', '.join(LOSSES)}, got '{self.loss}'")
-        if self.eps_schedule not in EPS_SCHEDULES:
-            raise ConfigError(f"eps_schedule must be one of {', '.join(EPS_SCHEDULES)}, got '{self.eps_schedule}'")
-        for name, choices in (("rnd_input", RND_INPUTS), ("rnd_bonus_timing", RND_BONUS_TIMINGS),
-                              ("rnd_optimizer", RND_OPTIMIZERS), ("minigrid_obs", MINIGRID_OBS)):
+            C.check_int(name, getattr(self, name), minimum=1)
+        C.check_int("start_steps", self.start_steps, minimum=0)
+        C.check_unit("gamma", self.gamma)
+        C.check_positive("tau", self.tau)
+        C.check_unit("tau", self.tau, closed=True)
+        C.check_unit("eps_start", self.eps_start, closed=True)
+        C.check_unit("eps_end", self.eps_end, closed=True)
+        for name, choices in (("loss", LOSSES), ("eps_schedule", EPS_SCHEDULES), ("rnd_input", RND_INPUTS),
+                              ("rnd_bonus_timing", RND_BONUS_TIMINGS), ("rnd_optimizer", RND_OPTIMIZERS),
+                              ("minigrid_obs", MINIGRID_OBS)):
             if getattr(self, name) not in choices:
-                raise ConfigError(f"{name} must be one of {', '.join(choices)}, got '{getattr(self, name)}'")
-        if not math.isfinite(self.shift):
-            raise ConfigError(f"shift must be finite, got {self.shift}")
-        if self.shifts is not None:
-            object.__setattr__(self, "shifts", tuple(float(b) for b in self.shifts))
-            if len(self.shifts) < 1 or not all(math.isfinite(b) for b in self.shifts):
-                raise ConfigError(f"shifts must be a non-empty tuple of finite numbers, got {self.shifts}")
-            if self.shift != 0.0:
-                raise ConfigError("give either shift (one member) or shifts (a sweep), not both")
+                raise C.ConfigError(f"{name} must be one of {', '.join(choices)}, got '{getattr(self, name)}'")
+        if not isinstance(self.shifts, (tuple, list)) or not self.shifts or not all(
+            isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b) for b in self.shifts
+        ):
+            raise C.ConfigError(f"shifts must be a non-empty tuple of finite numbers, got {self.shifts!r}")
+        object.__setattr__(self, "shifts", tuple(float(b) for b in self.shifts))
 
     @property
     def reward_shifts(self) -> tuple[float, ...]:
-        return self.shifts if self.shifts is not None else (float(self.shift),)
+        """b_m of each reward column (the same as ``shifts``; the TD3 family fills in defaults)."""
+        return self.shifts
 
     def epsilon(self, step: int) -> float:
         """Exploration rate at global env step ``step`` (0 = the run's first step)."""
@@ -197,7 +196,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "buffer_size": 10_000,
         "gamma": 0.99,
         "train_frequency": 10,
-        "target_tau": 1.0,
+        "tau": 1.0,
         "target_update_period": 50,
         "start_steps": 10_000,
         "eps_start": 1.0,
@@ -208,8 +207,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
-NAME_DEFAULTS: dict[str, dict[str, Any]] = {"dqn": {"rnd": False}, "rnd": {"rnd": True}}
-
 
 def make(
     config: Config,
@@ -219,72 +216,56 @@ def make(
     seed: int = 0,
     device: str | torch.device = "cpu",
     init_offsets: torch.Tensor | None = None,
-) -> "DQNAgent":
-    """Build a DQN(+RND) agent with one member per entry of ``config.reward_shifts``."""
+    dtype: torch.dtype | None = None,
+) -> "DQN":
+    """Build a DQN(+RND) agent with one member per entry of ``config.shifts``."""
     name = "rnd" if config.rnd else "dqn"
-    if not spaces.discrete:
-        raise ConfigError(
-            f"algorithm '{name}' needs a discrete action space, got a continuous {spaces.action_dim}-dimensional one"
-        )
-    M = len(config.reward_shifts)
-    if members is not None and members != M:
-        raise ConfigError(f"'{name}' has {M} member(s) (one per shift); members={members} disagrees")
-    return DQNAgent(config, spaces, seed=seed, device=device, init_offsets=init_offsets)
+    members = C.resolve_members(name, members, len(config.reward_shifts))
+    C.check_make_args(name, spaces, members, init_offsets, discrete=True)
+    return DQN(config, spaces, members=members, seed=seed, device=torch.device(device), init_offsets=init_offsets,
+               dtype=C.resolve_dtype(dtype))
 
 
-class DQNAgent:
+class DQN:
     """Q-networks for M shifts (one vectorized model), target, optimizer, optional RND."""
 
     def __init__(
-        self,
-        config: Config,
-        spaces: Spaces,
-        *,
-        seed: int,
-        device: str | torch.device,
-        init_offsets: torch.Tensor | None,
+        self, config: Config, spaces: Spaces, *, members: int, seed: int, device: torch.device,
+        init_offsets: torch.Tensor | None, dtype: torch.dtype,
     ) -> None:
-        self.config = config
-        self.device = torch.device(device)
-        self.reward_shifts = config.reward_shifts
-        M = len(self.reward_shifts)
-        self.members = M
-        self.num_policies = M
+        cfg = self.config = config
+        self.name = "rnd" if cfg.rnd else "dqn"
+        self.device = device
+        self.reward_shifts = cfg.reward_shifts
+        self.members = self.num_policies = M = members
         self.num_masks = 0
         self.num_actions = spaces.action_dim
         obs_dim = spaces.obs_dim
 
-        # Members start identical (shared generators): in a sweep the shift is the only difference.
-        self.q = VectorizedMLP(
-            obs_dim, config.hidden, self.num_actions, M, member_generators(seed, M, shared=True, stream=0)
-        ).to(self.device)
+        # Members start identical (shared seeding): in a sweep the shift is the only difference.
+        self.q = C.make_mlp(obs_dim, cfg.hidden, self.num_actions, M, seed=seed, stream=STREAM_Q).to(device, dtype)
         if init_offsets is not None:
-            off = torch.as_tensor(init_offsets, dtype=torch.float32).reshape(-1)
-            if off.numel() not in (1, M):
-                raise ConfigError(f"init_offsets has {off.numel()} values, expected {M} (one per member)")
-            self.q.add_output_bias(off.expand(M).to(self.device))
-        self.q_target = copy.deepcopy(self.q)
-        for p in self.q_target.parameters():
-            p.requires_grad_(False)
-        self.opt = torch.optim.Adam(self.q.parameters(), lr=config.lr)
+            self.q.add_output_bias(torch.as_tensor(init_offsets, dtype=torch.float64).to(dtype))
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+        self.q_optimizer = C.adam(self.q.parameters(), cfg.lr)
 
         self.rnd_target: VectorizedMLP | None = None
         self.rnd_predictor: VectorizedMLP | None = None
-        if config.rnd:
-            self.rnd_target = VectorizedMLP(
-                obs_dim, config.rnd_hidden, config.rnd_out, 1, member_generators(seed, 1, shared=False, stream=2)
-            ).to(self.device)
-            for p in self.rnd_target.parameters():
-                p.requires_grad_(False)  # fixed random network
-            self.rnd_predictor = VectorizedMLP(
-                obs_dim, config.rnd_hidden, config.rnd_out, 1, member_generators(seed, 1, shared=False, stream=3)
-            ).to(self.device)
-            self.rnd_opt = torch.optim.Adam(self.rnd_predictor.parameters(), lr=config.rnd_lr)
+        if cfg.rnd:
+            self.rnd_target = C.make_mlp(obs_dim, cfg.rnd_hidden, cfg.rnd_out, 1, seed=seed,
+                                         stream=STREAM_RND_TARGET).to(device, dtype).requires_grad_(False)  # fixed random network
+            self.rnd_predictor = C.make_mlp(obs_dim, cfg.rnd_hidden, cfg.rnd_out, 1, seed=seed,
+                                            stream=STREAM_RND_PREDICTOR).to(device, dtype)
+            self.predictor_optimizer = C.adam(self.rnd_predictor.parameters(), cfg.rnd_lr)
 
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(int(seed) * 1_000_003 + 201)
-        self.updates = 0
-        self.epsilon = config.epsilon(0)
+        self.generator = C.seeded_generator(seed, C.STREAM_UPDATE, device)  # epsilon-greedy exploration
+        self.num_updates = 0
+        self.epsilon = cfg.epsilon(0)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The networks' dtype (read from them: a caller may convert them after ``make``)."""
+        return self.q.layers[0].weight.dtype
 
     # -- pieces -------------------------------------------------------------------------
     def rnd_error(self, states: torch.Tensor) -> torch.Tensor:
@@ -292,8 +273,8 @@ class DQNAgent:
         assert self.rnd_target is not None and self.rnd_predictor is not None
         x = states.unsqueeze(0)  # [1, B, obs]
         with torch.no_grad():
-            target = self.rnd_target(x)  # [1, B, out]
-        pred = self.rnd_predictor(x)  # [1, B, out]
+            target = C.mlp_forward(self.rnd_target, x)  # [1, B, out]
+        pred = C.mlp_forward(self.rnd_predictor, x)  # [1, B, out]
         if self.config.rnd_softmax:
             target, pred = F.softmax(target, dim=-1), F.softmax(pred, dim=-1)
         return (pred - target).pow(2).sum(-1)[0]  # [B]
@@ -317,64 +298,66 @@ class DQNAgent:
         if not (self.config.rnd and self.config.rnd_bonus_timing == "insert"):
             return 0.0
         state = self._rnd_input(observation, next_observation)
-        assert self.rnd_predictor is not None
-        like = self.rnd_predictor.layers[0].weight
-        return float(self.bonus(state.reshape(1, -1).to(like.device, like.dtype))[0])
+        return float(self.bonus(state.reshape(1, -1).to(self.device, self.dtype))[0])
 
     @torch.no_grad()
-    def td_target(self, batch: Batch, bonus: torch.Tensor | None = None) -> torch.Tensor:
+    def td_target(
+        self, rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor, bonus: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``y[m, i] = r_m[i] (+ bonus[i]) + gamma (1 - d[i]) max_a Q'_m(s'_i, a)`` -> ``[M, B]``."""
-        q_next = self.q_target(expand_members(batch.next_observations, self.members)).max(-1).values  # [M, B]
-        rewards = batch.rewards.T  # [M, B]
+        M = self.members
+        q_next = C.mlp_forward(self.q_target, next_obs[None].expand(M, -1, -1)).max(-1).values  # [M, B]
         assert rewards.shape == q_next.shape, (rewards.shape, q_next.shape)
         if bonus is not None:
             rewards = rewards + bonus.unsqueeze(0)
-        return rewards + self.config.gamma * (1.0 - batch.terminations) * q_next
+        return rewards + self.config.gamma * not_done * q_next
 
     # -- Agent protocol -----------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg, M = self.config, self.members
+        obs, actions, rewards, next_obs, not_done = C.batch_tensors(
+            batch, self.dtype, self.device, M, action_dtype=torch.long)
         metrics: dict[str, torch.Tensor] = {}
         bonus = rnd_loss = None
         if cfg.rnd:
-            err = self.rnd_error(self._rnd_input(batch.observations, batch.next_observations))  # [B], before this update
+            err = self.rnd_error(self._rnd_input(obs, next_obs))  # [B], before this update
             batch_bonus = err.detach().clamp(0.0, cfg.rnd_bonus_clip)
             metrics["bonus"] = batch_bonus.mean()  # what the predictor would pay these rows now
             if cfg.rnd_bonus_timing == "sample":
                 bonus = batch_bonus  # else the bonus is already in the stored rewards
             rnd_loss = err.sum()  # RND.py get_reward: pow(2).sum() over rows and outputs
 
-        y = self.td_target(batch, bonus)  # [M, B]
-        actions = batch.actions.long().reshape(1, -1, 1).expand(M, -1, 1)  # [M, B, 1]
-        q = self.q(expand_members(batch.observations, M)).gather(-1, actions).squeeze(-1)  # [M, B]
+        y = self.td_target(rewards, next_obs, not_done, bonus)  # [M, B]
+        index = actions.reshape(1, -1, 1).expand(M, -1, 1)  # [M, B, 1]
+        q = C.mlp_forward(self.q, obs[None].expand(M, -1, -1)).gather(-1, index).squeeze(-1)  # [M, B]
         if cfg.loss == "huber":
             per_member = F.smooth_l1_loss(q, y, reduction="none").mean(-1)  # [M]
         else:
             per_member = (q - y).pow(2).mean(-1)  # [M]
         loss = per_member.sum()
-        self.opt.zero_grad(set_to_none=True)
+        self.q_optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        self.opt.step()
+        self.q_optimizer.step()
 
         if rnd_loss is not None:
             if cfg.rnd_optimizer == "corrected":
-                self.rnd_opt.zero_grad(set_to_none=True)
+                self.predictor_optimizer.zero_grad(set_to_none=True)
             # release: no zero_grad, so .grad holds the sum of every step's gradient (RND.py RND.update)
             rnd_loss.backward()
-            self.rnd_opt.step()
-            metrics["rnd_loss"] = rnd_loss.detach() / batch.observations.shape[0]  # per row
+            self.predictor_optimizer.step()
+            metrics["rnd_loss"] = rnd_loss.detach() / obs.shape[0]  # per row
 
-        self.updates += 1
-        if self.updates % cfg.target_update_period == 0:
-            soft_update(self.q_target, self.q, cfg.target_tau)
-        metrics.update({"loss": per_member.detach(), "q": q.detach().mean(-1), "target": y.mean(-1)})
+        self.num_updates += 1
+        if self.num_updates % cfg.target_update_period == 0:
+            soft_update(self.q_target, self.q, cfg.tau)
+        metrics.update({"critic_loss": per_member.detach(), "q_mean": q.detach().mean(-1), "target_mean": y.mean(-1)})
         return metrics
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, *, explore: bool = False) -> torch.Tensor:
         """``[M, B, obs] -> [M, B]`` int64 greedy actions (epsilon-greedy at the last explore step)."""
         assert observations.dim() == 3 and observations.shape[0] == self.members, observations.shape
-        greedy = self.q(observations.to(self.device, torch.float32)).argmax(-1)  # [M, B]
+        greedy = C.mlp_forward(self.q, observations.to(self.device, self.dtype)).argmax(-1)  # [M, B]
         if not explore:
             return greedy
         u = torch.rand(greedy.shape, generator=self.generator, device=self.device)
@@ -391,37 +374,33 @@ class DQNAgent:
     def end_episode(self, *, step: int) -> None:
         return None
 
-    def state_dict(self) -> dict[str, Any]:
-        state: dict[str, Any] = {
-            "q": self.q.state_dict(),
-            "q_target": self.q_target.state_dict(),
-            "opt": self.opt.state_dict(),
-            "generator": self.generator.get_state(),
-            "updates": self.updates,
-            "epsilon": self.epsilon,
-        }
+    # -- checkpointing ------------------------------------------------------------------
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        mods: dict[str, torch.nn.Module] = {"q": self.q, "q_target": self.q_target}
+        if self.rnd_target is not None and self.rnd_predictor is not None:
+            mods.update(rnd_target=self.rnd_target, rnd_predictor=self.rnd_predictor)
+        return mods
+
+    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        opts: dict[str, torch.optim.Optimizer] = {"q": self.q_optimizer}
         if self.config.rnd:
-            assert self.rnd_target is not None and self.rnd_predictor is not None
-            state.update(
-                rnd_target=self.rnd_target.state_dict(),
-                rnd_predictor=self.rnd_predictor.state_dict(),
-                rnd_opt=self.rnd_opt.state_dict(),
-                # the accumulated gradients are part of the release optimizer's state
-                rnd_grads=[None if p.grad is None else p.grad.detach().clone() for p in self.rnd_predictor.parameters()],
-            )
+            opts["predictor"] = self.predictor_optimizer
+        return opts
+
+    def _generators(self) -> dict[str, torch.Generator]:
+        return {"generator": self.generator}
+
+    def state_dict(self) -> dict[str, Any]:
+        state = C.agent_state(self, self.name)
+        state["epsilon"] = self.epsilon
+        if self.rnd_predictor is not None:
+            # the accumulated gradients are part of the release optimizer's state
+            state["rnd_grads"] = [None if p.grad is None else p.grad.detach().clone() for p in self.rnd_predictor.parameters()]
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.q.load_state_dict(state["q"])
-        self.q_target.load_state_dict(state["q_target"])
-        self.opt.load_state_dict(state["opt"])
-        self.generator.set_state(state["generator"])
-        self.updates = int(state["updates"])
+        C.load_agent_state(self, self.name, state)
         self.epsilon = float(state["epsilon"])
-        if self.config.rnd:
-            assert self.rnd_target is not None and self.rnd_predictor is not None
-            self.rnd_target.load_state_dict(state["rnd_target"])
-            self.rnd_predictor.load_state_dict(state["rnd_predictor"])
-            self.rnd_opt.load_state_dict(state["rnd_opt"])
+        if self.rnd_predictor is not None:
             for p, g in zip(self.rnd_predictor.parameters(), state.get("rnd_grads") or []):
                 p.grad = None if g is None else g.to(p.device, p.dtype).clone()

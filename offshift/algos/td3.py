@@ -15,8 +15,8 @@ no Python loop over members). Member ``j*K + k`` is twin ``j`` (0: Q1, 1: Q2) of
 Pair ``k`` is trained on reward column ``k`` of the batch, which the collector already
 relabeled as ``r + b_k`` (the shift is applied once, at insert):
 
-* ``td3`` -- K = 1, b = (reward_shift,). ``reward_shift`` reproduces the paper's
-  motivating example (Humanoid with/without its +5 alive bonus, see :data:`HUMANOID_NOTE`).
+* ``td3`` -- K = 1, b = ``shifts`` (one value, default 0). ``shifts=(-5,)`` reproduces the
+  paper's motivating example (Humanoid with/without its +5 alive bonus, see :data:`HUMANOID_NOTE`).
 * ``ensemble-td3`` -- K pairs, all b_k = 0, independently initialised; one pair, drawn
   uniformly, drives the actor.
 * ``rrs`` -- Random Reward Shift (Sun et al., Algorithm 1): K pairs with b_k evenly
@@ -40,30 +40,43 @@ aim needs a latency-bound setting (a GPU at batch 256), not measured here.
 Evaluation (``act`` without ``explore``): the actor's deterministic action; for
 Bootstrapped TD3, among the K heads' actions the one with the highest mean Q1 over the K
 critics (a value vote, the continuous analogue of Bootstrapped DQN's majority vote).
+
+Shared pieces (:mod:`offshift.algos.common`): the 2K critics are ``common.make_twin_critic``'s
+layout (Q1s first) drawn as an ensemble (each network its own weights, streams 0 and 1 of the
+run seed as before the shared helpers), the critic inputs are ``common.twin_q``'s, the actor
+loss reads Q1 through ``common.mlp_forward`` with detached weights, the optimizers are
+``common.adam``, the noise comes from ``generator`` (``STREAM_UPDATE``: smoothing and
+exploration noise) and the switch draws from ``switch_generator`` (``STREAM_SWITCH``).
 """
 
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import InitVar, dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from offshift.algos import common as C
 from offshift.algos.registry import Spaces
 from offshift.buffer import Batch
-from offshift.errors import ConfigError
-from offshift.nets import VectorizedMLP, expand_members, member_generators, soft_update
+from offshift.nets import VectorizedMLP, soft_update
 
 VARIANTS = ("td3", "ensemble-td3", "bootstrapped-td3", "rrs")
 MULTI = ("ensemble-td3", "bootstrapped-td3", "rrs")
+
+# Initialisation streams of the actors and of the 2K critics: the TD3 family's own (each network
+# drawn independently: an ensemble), kept from before the shared helpers so that its initial
+# weights for a seed are those of the runs already recorded.
+STREAM_ACTOR = 0
+STREAM_CRITIC = 1
 
 HUMANOID_NOTE = """\
 The paper's motivating example (Sun et al., section 3, Figure 1): TD3 on Humanoid with
 its default alive bonus (+5 per healthy step) against TD3 with the bonus removed, both
 scored on the unmodified task. Two ways to run the ablation:
-  offshift online --algo td3 --env Humanoid-v5 --reward-shift -5        # r - 5 on every step
+  offshift online --algo td3 --env Humanoid-v5 --shifts=-5                # r - 5 on every step
   offshift online --algo td3 --env Humanoid-v5 --env-kwarg healthy_reward=0
 The first subtracts 5 from every reward, including the terminal (unhealthy) step that got
 no bonus; the second removes the bonus inside the env. Evaluation always uses the default
@@ -75,7 +88,7 @@ class Config:
     """TD3 family. Defaults: sfujim/TD3 ``main.py`` / ``TD3.py`` (the authors' release)."""
 
     variant: str = "td3"
-    """One of td3, ensemble-td3, bootstrapped-td3, rrs."""
+    """One of td3, ensemble-td3, bootstrapped-td3, rrs (set by the algorithm's registry name)."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden widths of actor and critics (TD3.py: Linear(., 256), Linear(256, 256))."""
     actor_lr: float = 3e-4
@@ -102,65 +115,75 @@ class Config:
     """Env steps per update (main.py: policy.train once per env step after start_timesteps)."""
     buffer_size: int = 1_000_000
     """Replay capacity (sfujim/TD3 utils.ReplayBuffer: max_size=int(1e6))."""
-    reward_shift: float = 0.0
-    """td3 only: train on r + reward_shift (e.g. -5 removes Humanoid's alive bonus)."""
+    shifts: tuple[float, ...] | None = None
+    """The shift b_k of each critic pair's reward column (r + b_k, written once at insert).
+    td3: one value (default 0; -5 removes Humanoid's alive bonus); rrs: one per pair (default:
+    K values evenly spaced in [-shift_range, shift_range]); ensemble-td3 and bootstrapped-td3
+    train every pair on the raw reward (no shifts)."""
     num_critics: int | None = None
     """K: twin-critic pairs (ensemble, rrs) or heads (bootstrapped). Default len(shifts) or 3."""
-    shifts: tuple[float, ...] | None = None
-    """rrs only: the K shifts b_k. Default: K values evenly spaced in [-shift_range, shift_range]."""
     shift_range: float = 0.5
     """rrs only: half-width of the evenly spaced shifts (paper: 0.5 default, 1.0 ablation)."""
     switch_every: int = 1000
-    """Redraw the driving pair / acting head at an episode end once this many env steps passed."""
+    """Redraw the driving pair / acting head at an episode end once this many env steps passed
+    (ensemble-td3, bootstrapped-td3, rrs; the paper: "after each episode with length of 1000 timesteps")."""
     mask_prob: float = 0.5
-    """bootstrapped-td3 only: Bernoulli probability of each bootstrap mask entry."""
+    """bootstrapped-td3 only: Bernoulli probability of each bootstrap mask entry (Osband et al. 2016: p = 0.5)."""
+    reward_shift: InitVar[float | None] = None
+    """The older spelling of ``shifts=(b,)`` for td3 (not stored: configs and records carry ``shifts``)."""
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, reward_shift: float | None) -> None:
+        defaults = type(self).__dataclass_fields__
         if self.variant not in VARIANTS:
-            raise ConfigError(f"variant must be one of {', '.join(VARIANTS)}, got '{self.variant}'")
-        if not self.hidden or any(int(h) < 1 for h in self.hidden):
-            raise ConfigError(f"hidden must be a non-empty tuple of positive widths, got {self.hidden}")
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+            raise C.ConfigError(f"variant must be one of {', '.join(VARIANTS)}, got '{self.variant}'")
+        C.check_hidden("hidden", self.hidden)
         for name in ("actor_lr", "critic_lr"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+            C.check_positive(name, getattr(self, name))
         for name in ("batch_size", "policy_delay", "train_frequency", "buffer_size", "switch_every"):
-            if int(getattr(self, name)) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.start_steps < 0:
-            raise ConfigError(f"start_steps must be >= 0, got {self.start_steps}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ConfigError(f"gamma must be in [0, 1), got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ConfigError(f"tau must be in (0, 1], got {self.tau}")
+            C.check_int(name, getattr(self, name), minimum=1)
+        C.check_int("start_steps", self.start_steps, minimum=0)
+        C.check_unit("gamma", self.gamma)
+        C.check_unit("tau", self.tau, closed=True)
         for name in ("policy_noise", "noise_clip", "exploration_noise", "shift_range"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 < self.mask_prob <= 1.0:
-            raise ConfigError(f"mask_prob must be in (0, 1], got {self.mask_prob}")
-        if not np.isfinite(self.reward_shift):
-            raise ConfigError(f"reward_shift must be finite, got {self.reward_shift}")
-        if self.reward_shift != 0.0 and self.variant != "td3":
-            raise ConfigError(f"reward_shift applies to variant td3 only (use shifts for rrs), got variant '{self.variant}'")
-        if self.shifts is not None:
-            object.__setattr__(self, "shifts", tuple(float(b) for b in self.shifts))
-            if self.variant != "rrs":
-                raise ConfigError(
-                    f"shifts applies to variant rrs only (ensemble-td3 and bootstrapped-td3 train every "
-                    f"critic on the raw reward; td3 takes reward_shift), got variant '{self.variant}'"
-                )
-            if len(self.shifts) < 1 or not all(np.isfinite(self.shifts)):
-                raise ConfigError(f"shifts must be a non-empty tuple of finite numbers, got {self.shifts}")
+            C.check_positive(name, getattr(self, name), allow_zero=True)
+        C.check_positive("mask_prob", self.mask_prob)
+        C.check_unit("mask_prob", self.mask_prob, closed=True)
+        if reward_shift is not None:
+            if self.shifts is not None:
+                raise C.ConfigError("give shifts (reward_shift is its older spelling), not both")
+            object.__setattr__(self, "shifts", (reward_shift,))
         if self.num_critics is not None:
-            if int(self.num_critics) < 1:
-                raise ConfigError(f"num_critics (K) must be >= 1, got {self.num_critics}")
+            C.check_int("num_critics (K)", self.num_critics, minimum=1)
             if self.variant == "td3" and self.num_critics != 1:
-                raise ConfigError(f"variant td3 has one critic pair; num_critics must be 1, got {self.num_critics}")
-            if self.shifts is not None and len(self.shifts) != self.num_critics:
-                raise ConfigError(
+                raise C.ConfigError(f"variant td3 has one critic pair; num_critics must be 1, got {self.num_critics}")
+        if self.shifts is not None:
+            if not isinstance(self.shifts, (tuple, list)) or not self.shifts or not all(
+                isinstance(b, (int, float)) and not isinstance(b, bool) and np.isfinite(b) for b in self.shifts
+            ):
+                raise C.ConfigError(f"shifts must be a non-empty tuple of finite numbers, got {self.shifts!r}")
+            object.__setattr__(self, "shifts", tuple(float(b) for b in self.shifts))
+            if self.variant in ("ensemble-td3", "bootstrapped-td3"):
+                raise C.ConfigError(
+                    f"shifts applies to td3 (one) and rrs (one per critic pair); {self.variant} trains every "
+                    "critic on the raw reward"
+                )
+            if self.variant == "td3" and len(self.shifts) != 1:
+                raise C.ConfigError(
+                    f"variant td3 trains one critic pair: shifts must hold one value, got {len(self.shifts)} "
+                    "(rrs trains one pair per shift; for a shift sweep run one process per shift)"
+                )
+            if self.num_critics is not None and len(self.shifts) != self.num_critics:
+                raise C.ConfigError(
                     f"shifts has {len(self.shifts)} values but num_critics (K) is {self.num_critics}; "
                     "give one shift per critic pair"
                 )
+            if self.variant == "rrs" and self.shift_range != defaults["shift_range"].default:
+                raise C.ConfigError("give shifts or shift_range, not both (shifts would win silently)")
+        # A field that only one variant reads, set for another, would be silently ignored.
+        only = {"shift_range": ("rrs",), "switch_every": MULTI, "mask_prob": ("bootstrapped-td3",)}
+        for name, variants in only.items():
+            if self.variant not in variants and getattr(self, name) != defaults[name].default:
+                raise C.ConfigError(f"{name} applies to {', '.join(variants)}; variant {self.variant} does not use it")
 
     @property
     def K(self) -> int:
@@ -173,14 +196,10 @@ class Config:
 
     @property
     def reward_shifts(self) -> tuple[float, ...]:
-        """b_k of each reward column, applied once when a transition enters the buffer."""
-        if self.variant == "td3":
-            return (float(self.reward_shift),)
-        if self.variant == "rrs":
-            if self.shifts is not None:
-                return self.shifts
-            if self.K == 1:
-                return (0.0,)
+        """b_k of each reward column (``shifts`` with the variant's default filled in)."""
+        if self.shifts is not None:
+            return self.shifts
+        if self.variant == "rrs" and self.K > 1:
             return tuple(float(b) for b in np.linspace(-self.shift_range, self.shift_range, self.K))
         return (0.0,) * self.K
 
@@ -191,9 +210,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "small": {"start_steps": 1_000, "buffer_size": 100_000},
 }
 
-# Algorithm name -> Config fields that name implies (used by registry.make_config).
-NAME_DEFAULTS: dict[str, dict[str, Any]] = {name: {"variant": name} for name in VARIANTS}
-
 
 def make(
     config: Config,
@@ -203,93 +219,66 @@ def make(
     seed: int = 0,
     device: str | torch.device = "cpu",
     init_offsets: torch.Tensor | None = None,
-) -> "TD3Agent":
-    """Build a TD3-family agent. ``members`` (if given) must equal ``config.K``."""
-    if spaces.discrete:
-        raise ConfigError(
-            f"algorithm '{config.variant}' needs a continuous (Box) action space, got {spaces.action_dim} discrete actions"
-        )
-    if members is not None and members != config.K:
-        raise ConfigError(f"'{config.variant}' trains {config.K} reward column(s) (K); members={members} disagrees")
-    return TD3Agent(config, spaces, seed=seed, device=device, init_offsets=init_offsets)
+    dtype: torch.dtype | None = None,
+) -> "TD3":
+    """Build a TD3-family agent; ``members`` (None: the config's K) must equal ``config.K``."""
+    members = C.resolve_members(config.variant, members, config.K)
+    # TD3 squashes onto [low, high] (TD3.py scales by max_action; offshift by each bound): any finite Box
+    C.check_make_args(config.variant, spaces, members, init_offsets, symmetric=False)
+    return TD3(config, spaces, seed=seed, device=torch.device(device), init_offsets=init_offsets,
+               dtype=C.resolve_dtype(dtype))
 
 
-def _member_forward(mlp: VectorizedMLP, x: torch.Tensor, members: slice) -> torch.Tensor:
-    """Forward a contiguous slice of members with *detached* weights (grads reach ``x`` only).
-
-    Used for the actor loss: the critic is a fixed function there, so no gradient is
-    accumulated in (or computed for) the 2K critic members that are not needed.
-    """
-    n = len(mlp.layers)
-    for i, layer in enumerate(mlp.layers):
-        x = torch.baddbmm(layer.bias[members].detach(), x, layer.weight[members].detach())
-        if i < n - 1:
-            x = mlp.activation(x)
-    return x
-
-
-class TD3Agent:
+class TD3:
     """State of a TD3-family agent: actor(s), 2K critics, targets, optimizers, generators."""
 
     def __init__(
-        self,
-        config: Config,
-        spaces: Spaces,
-        *,
-        seed: int,
-        device: str | torch.device,
-        init_offsets: torch.Tensor | None,
+        self, config: Config, spaces: Spaces, *, seed: int, device: torch.device,
+        init_offsets: torch.Tensor | None, dtype: torch.dtype,
     ) -> None:
-        self.config = config
-        self.device = torch.device(device)
-        K = config.K
-        self.K = K
+        cfg = self.config = config
+        self.device, self.dtype = device, dtype
+        K = self.K = cfg.K
         self.members = K
         self.num_policies = 1
-        self.bootstrapped = config.variant == "bootstrapped-td3"
+        self.bootstrapped = cfg.variant == "bootstrapped-td3"
         self.num_masks = K if self.bootstrapped else 0
-        self.reward_shifts = config.reward_shifts
+        self.reward_shifts = cfg.reward_shifts
         self.heads = K if self.bootstrapped else 1  # number of actors
-        self.obs_dim, self.act_dim = spaces.obs_dim, spaces.action_dim
+        self.obs_dim, self.act_dim = o, a = spaces.obs_dim, spaces.action_dim
 
         assert spaces.action_low is not None and spaces.action_high is not None
-        f32 = dict(dtype=torch.float32, device=self.device)
-        self.action_low = torch.tensor(spaces.action_low, **f32)  # [act]
-        self.action_high = torch.tensor(spaces.action_high, **f32)  # [act]
+        like = dict(dtype=dtype, device=device)
+        self.action_low = torch.tensor(spaces.action_low, **like)  # [act]
+        self.action_high = torch.tensor(spaces.action_high, **like)  # [act]
         self.action_scale = (self.action_high - self.action_low) / 2  # half range, as TD3's main.py scales noise
 
-        self.actor = VectorizedMLP(
-            self.obs_dim, config.hidden, self.act_dim, self.heads, member_generators(seed, self.heads, shared=False, stream=0)
-        ).to(self.device)
-        self.critic = VectorizedMLP(
-            self.obs_dim + self.act_dim, config.hidden, 1, 2 * K, member_generators(seed, 2 * K, shared=False, stream=1)
-        ).to(self.device)
-        if init_offsets is not None:
-            off = torch.as_tensor(init_offsets, dtype=torch.float32, device=self.device).reshape(-1)
-            if off.numel() == 1:
-                off = off.expand(K)
-            if off.numel() != K:
-                raise ConfigError(f"init_offsets has {off.numel()} values, expected {K} (one per critic pair)")
-            self.critic.add_output_bias(torch.cat([off, off]))  # both twins of pair k
-        self.actor_target = copy.deepcopy(self.actor)
-        self.critic_target = copy.deepcopy(self.critic)
-        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
-            p.requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
+        self.actor = C.make_mlp(o, cfg.hidden, a, self.heads, seed=seed, stream=STREAM_ACTOR, shared=False)
+        self.critic = C.make_twin_critic(o + a, cfg.hidden, K, seed=seed, ensemble_stream=STREAM_CRITIC)
+        for net in (self.actor, self.critic):
+            net.to(**like)
+        C.add_init_offsets(self.critic, init_offsets)  # both twins of pair k
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_optimizer = C.adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_optimizer = C.adam(self.critic.parameters(), cfg.critic_lr)
 
-        self.noise_gen = torch.Generator(device=self.device)
-        self.noise_gen.manual_seed(int(seed) * 1_000_003 + 101)
-        self.draw_gen = torch.Generator(device=self.device)
-        self.draw_gen.manual_seed(int(seed) * 1_000_003 + 102)
-        self.total_it = 0
+        self.generator = C.seeded_generator(seed, C.STREAM_UPDATE, device)  # smoothing and exploration noise
+        self.switch_generator = C.seeded_generator(seed, C.STREAM_SWITCH, device)
+        self.num_updates = 0
         self.last_switch = 0
         self.driver = self._draw()
-        self.last_actor_loss = torch.zeros((), **f32)
+        self.last_actor_loss = torch.zeros((), **like)
+
+    # The names of the agent's pieces before the shared contract (read by the reference tests).
+    noise_gen = property(lambda self: self.generator)
+    draw_gen = property(lambda self: self.switch_generator)
+    actor_opt = property(lambda self: self.actor_optimizer)
+    critic_opt = property(lambda self: self.critic_optimizer)
 
     # -- pieces -------------------------------------------------------------------------
     def _draw(self) -> int:
-        return int(torch.randint(0, self.K, (1,), generator=self.draw_gen, device=self.device).item())
+        return int(torch.randint(0, self.K, (1,), generator=self.switch_generator, device=self.device).item())
 
     def _squash(self, raw: torch.Tensor) -> torch.Tensor:
         """tanh output mapped onto [low, high] (TD3.py: (max - min) * (tanh + 1) / 2 + min)."""
@@ -297,39 +286,27 @@ class TD3Agent:
 
     def _pi(self, actor: VectorizedMLP, obs: torch.Tensor) -> torch.Tensor:
         """``[B, obs] -> [heads, B, act]``."""
-        return self._squash(actor(expand_members(obs, self.heads)))
-
-    def _critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """``obs [B, o]``, ``act [B, a]`` or ``[heads, B, a]`` -> ``[2K, B, o+a]`` (member j*K+k)."""
-        K = self.K
-        if act.dim() == 2:
-            return expand_members(torch.cat([obs, act], dim=-1), 2 * K)
-        x = torch.cat([expand_members(obs, act.shape[0]), act], dim=-1)  # [heads, B, o+a]
-        if act.shape[0] == 1:
-            return x.expand(2 * K, *x.shape[1:])
-        assert act.shape[0] == K, (act.shape, K)
-        return x.unsqueeze(0).expand(2, *x.shape).reshape(2 * K, *x.shape[1:])  # head k feeds both twins of pair k
+        return self._squash(C.mlp_forward(actor, obs[None].expand(self.heads, -1, -1)))
 
     @torch.no_grad()
-    def td_target(self, batch: Batch) -> torch.Tensor:
+    def td_target(self, rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor) -> torch.Tensor:
         """``y[k, i] = r_k[i] + gamma (1 - d[i]) min_j Q'_{j,k}(s'_i, a'_{k,i})`` -> ``[K, B]``.
 
-        ``r_k`` is reward column k (already ``r + b_k``); ``a'`` is the target actor's action
+        ``rewards [K, B]``: column k already ``r + b_k``; ``a'`` is the target actor's action
         with clipped smoothing noise (head k's for Bootstrapped TD3, the one actor's otherwise).
         """
         cfg, K = self.config, self.K
-        next_a = self._pi(self.actor_target, batch.next_observations)  # [heads, B, act]
+        next_a = self._pi(self.actor_target, next_obs)  # [heads, B, act]
         if cfg.policy_noise > 0:
-            eps = torch.randn(next_a.shape, generator=self.noise_gen, device=self.device)
+            eps = C.randn(next_a.shape, self.generator, next_a)
             noise = (eps * cfg.policy_noise * self.action_scale).clamp(
                 -cfg.noise_clip * self.action_scale, cfg.noise_clip * self.action_scale
             )
             next_a = torch.max(torch.min(next_a + noise, self.action_high), self.action_low)
-        q_next = self.critic_target(self._critic_input(batch.next_observations, next_a)).squeeze(-1)  # [2K, B]
-        q_next = torch.min(q_next[:K], q_next[K:])  # [K, B] clipped double Q per pair
-        rewards = batch.rewards.T  # [K, B]
+        q_next = C.twin_q(self.critic_target, next_obs[None], next_a.expand(K, -1, -1))  # [2, K, B]
+        q_next = torch.min(q_next[0], q_next[1])  # [K, B] clipped double Q per pair
         assert rewards.shape == q_next.shape, (rewards.shape, q_next.shape)
-        return rewards + cfg.gamma * (1.0 - batch.terminations) * q_next
+        return rewards + cfg.gamma * not_done * q_next
 
     def _masked_mean(self, x: torch.Tensor, masks: torch.Tensor | None) -> torch.Tensor:
         """Mean over the batch axis (last) of ``x [..., K, B]``, per-head masked if bootstrapped."""
@@ -341,58 +318,60 @@ class TD3Agent:
     # -- Agent protocol -----------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg, K = self.config, self.K
-        self.total_it += 1
-        masks = batch.masks if self.bootstrapped else None
+        obs, actions, rewards, next_obs, not_done = C.batch_tensors(batch, self.dtype, self.device, K)
+        masks = None
         if self.bootstrapped:
-            assert masks is not None and masks.shape[1] == K, "bootstrapped-td3 needs a buffer with K mask columns"
+            assert batch.masks is not None and batch.masks.shape[1] == K, "bootstrapped-td3 needs a buffer with K mask columns"
+            masks = batch.masks.to(self.device, self.dtype)  # [B, K]
+        self.num_updates += 1
 
         # Critic: every pair k regresses onto its own target y_k (both twins).
-        y = self.td_target(batch)  # [K, B]
-        q = self.critic(self._critic_input(batch.observations, batch.actions)).squeeze(-1).view(2, K, -1)  # [2, K, B]
+        y = self.td_target(rewards, next_obs, not_done)  # [K, B]
+        q = C.twin_q(self.critic, obs[None], actions[None].expand(K, -1, -1))  # [2, K, B]
         td_err = (q - y.unsqueeze(0)).pow(2)  # [2, K, B]
         per_pair = self._masked_mean(td_err, masks).sum(0)  # [K] = mse(Q1_k) + mse(Q2_k)
         critic_loss = per_pair.sum()
-        self.critic_opt.zero_grad(set_to_none=True)
+        self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self.critic_opt.step()
+        self.critic_optimizer.step()
 
         # Delayed actor and target updates.
-        if self.total_it % cfg.policy_delay == 0:
-            a = self._pi(self.actor, batch.observations)  # [heads, B, act]
-            x = torch.cat([expand_members(batch.observations, self.heads), a], dim=-1)  # [heads, B, o+a]
+        if self.num_updates % cfg.policy_delay == 0:
+            a = self._pi(self.actor, obs)  # [heads, B, act]
+            x = torch.cat([obs[None].expand(self.heads, -1, -1), a], dim=-1)  # [heads, B, o+a]
             if self.bootstrapped:
-                q_pi = _member_forward(self.critic, x, slice(0, K)).squeeze(-1)  # [K, B] head k's own Q1
+                q_pi = C.mlp_forward(self.critic, x, detach_params=True, members=slice(0, K)).squeeze(-1)  # [K, B] head k's own Q1
                 actor_loss = -self._masked_mean(q_pi, masks).sum()
             else:
                 k = self.driver
-                actor_loss = -_member_forward(self.critic, x, slice(k, k + 1)).mean()  # Q1 of the driving pair
-            self.actor_opt.zero_grad(set_to_none=True)
+                actor_loss = -C.mlp_forward(self.critic, x, detach_params=True, members=slice(k, k + 1)).mean()  # Q1 of the driving pair
+            self.actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
-            self.actor_opt.step()
+            self.actor_optimizer.step()
             soft_update(self.critic_target, self.critic, cfg.tau)
             soft_update(self.actor_target, self.actor, cfg.tau)
             self.last_actor_loss = actor_loss.detach()
 
         return {
-            "critic_loss": critic_loss.detach() / K,
+            "critic_loss": per_pair.detach(),  # [K]
             "actor_loss": self.last_actor_loss,
-            "q": q[0].detach().mean(-1),  # [K] mean Q1 per pair
-            "target": y.mean(-1),  # [K]
+            "q_mean": q[0].detach().mean(-1),  # [K] mean Q1 per pair
+            "target_mean": y.mean(-1),  # [K]
         }
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, *, explore: bool = False) -> torch.Tensor:
         """``[1, B, obs] -> [1, B, act]``: the deterministic policy (value vote for bootstrapped)."""
         assert observations.dim() == 3 and observations.shape[0] == 1, observations.shape
-        obs = observations[0].to(self.device, torch.float32)  # [B, o]
+        obs = observations[0].to(self.device, self.dtype)  # [B, o]
         if not self.bootstrapped:
             a = self._pi(self.actor, obs)[0]  # [B, act]
         else:
+            K, B = self.K, obs.shape[0]
             cand = self._pi(self.actor, obs)  # [K, B, act] one proposal per head
-            B = obs.shape[0]
-            x = torch.cat([expand_members(obs, self.K), cand], dim=-1).reshape(1, self.K * B, -1)  # [1, K*B, o+a]
-            q = _member_forward(self.critic, x.expand(self.K, -1, -1), slice(0, self.K))  # [K critics, K*B, 1]
-            score = q.mean(0).view(self.K, B)  # [K proposals, B] mean Q1 over critics
+            x = torch.cat([obs[None].expand(K, -1, -1), cand], dim=-1).reshape(1, K * B, -1)  # [1, K*B, o+a]
+            q = C.mlp_forward(self.critic, x.expand(K, -1, -1), members=slice(0, K))  # [K critics, K*B, 1]
+            score = q.mean(0).view(K, B)  # [K proposals, B] mean Q1 over critics
             best = score.argmax(0)  # [B]
             a = cand[best, torch.arange(B, device=self.device)]  # [B, act]
         if explore:
@@ -400,16 +379,20 @@ class TD3Agent:
         return a.unsqueeze(0)
 
     def _add_exploration_noise(self, a: torch.Tensor) -> torch.Tensor:
-        eps = torch.randn(a.shape, generator=self.noise_gen, device=self.device)
+        eps = C.randn(a.shape, self.generator, a)
         return torch.max(torch.min(a + eps * self.config.exploration_noise * self.action_scale, self.action_high), self.action_low)
 
     @torch.no_grad()
     def explore(self, observation: torch.Tensor, *, step: int) -> torch.Tensor:
         """Acting head's (or the actor's) action plus N(0, (expl_noise * half range)^2), clipped."""
-        obs = observation.to(self.device, torch.float32).reshape(1, 1, -1)  # [1, 1, o]
+        obs = observation.to(self.device, self.dtype).reshape(1, 1, -1)  # [1, 1, o]
         h = self.driver if self.bootstrapped else 0
-        a = self._squash(_member_forward(self.actor, obs, slice(h, h + 1)))[0, 0]  # [act]
+        a = self._squash(C.mlp_forward(self.actor, obs, members=slice(h, h + 1)))[0, 0]  # [act]
         return self._add_exploration_noise(a)
+
+    def insert_bonus(self, observation: torch.Tensor, next_observation: torch.Tensor) -> float:
+        """No intrinsic reward: the collector stores the relabeled task reward as it is."""
+        return 0.0
 
     def end_episode(self, *, step: int) -> None:
         """Switch rule: redraw the driving pair / acting head once ``switch_every`` steps passed."""
@@ -417,28 +400,24 @@ class TD3Agent:
             self.driver = self._draw()
             self.last_switch = int(step)
 
+    # -- checkpointing ------------------------------------------------------------------
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
+                "critic_target": self.critic_target}
+
+    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor": self.actor_optimizer, "critic": self.critic_optimizer}
+
+    def _generators(self) -> dict[str, torch.Generator]:
+        return {"generator": self.generator, "switch_generator": self.switch_generator}
+
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "noise_gen": self.noise_gen.get_state(),
-            "draw_gen": self.draw_gen.get_state(),
-            "total_it": self.total_it,
-            "driver": self.driver,
-            "last_switch": self.last_switch,
-            "last_actor_loss": self.last_actor_loss.clone(),
-        }
+        state = C.agent_state(self, self.config.variant)
+        state.update(driver=self.driver, last_switch=self.last_switch, last_actor_loss=self.last_actor_loss.clone())
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
-            getattr(self, name).load_state_dict(state[name])
-        self.noise_gen.set_state(state["noise_gen"])
-        self.draw_gen.set_state(state["draw_gen"])
-        self.total_it = int(state["total_it"])
+        C.load_agent_state(self, self.config.variant, state)
         self.driver = int(state["driver"])
         self.last_switch = int(state["last_switch"])
         self.last_actor_loss = state["last_actor_loss"].to(self.device)

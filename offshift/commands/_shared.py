@@ -14,7 +14,7 @@ from typing import Any
 from offshift.errors import ConfigError
 
 # Set on the parsed namespace by the CLI itself, not options a user gave.
-_NOT_OPTIONS = ("func", "command", "command_line")
+_NOT_OPTIONS = ("func", "command", "command_line", "_shifts_flag", "_shifts_problem")
 
 
 def accept_negative_lists(parser: argparse.ArgumentParser) -> None:
@@ -24,6 +24,67 @@ def accept_negative_lists(parser: argparse.ArgumentParser) -> None:
     still works."""
     if hasattr(parser, "_negative_number_matcher"):
         parser._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*(,[-+]?[\d.eE+-]*)+$")
+
+
+class _ShiftsFlag(argparse.Action):
+    """``--shifts LIST``, or a hidden older spelling of it that takes one shift (``--shift B``,
+    ``--reward-shift B``); the value lands in ``args.shifts`` either way. A second shift flag or
+    a list given to a one-shift spelling is noted and refused by :func:`shifts_arg` (a
+    :class:`ConfigError`, one line), never silently replacing the first."""
+
+    def __init__(self, *args: Any, single: bool = False, **kwargs: Any) -> None:
+        self.single = single
+        super().__init__(*args, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        first = getattr(namespace, "_shifts_flag", None)
+        if first is not None:
+            namespace._shifts_problem = f"give the shifts once, as --shifts LIST (got {first} and {option_string})"
+        elif self.single and "," in str(values):
+            namespace._shifts_problem = f"{option_string} takes one shift; give several as --shifts LIST"
+        namespace._shifts_flag = option_string
+        setattr(namespace, self.dest, values)
+
+
+def add_shifts_flag(parser: argparse.ArgumentParser, help: str, *, aliases: tuple[str, ...] = ("--shift",)) -> None:
+    """``--shifts LIST``: the reward shifts b, one member per shift, in every training command.
+
+    ``aliases`` (``--shift``, ``--reward-shift``) are the flag's older spellings: hidden from
+    ``--help``, each takes one shift and means ``--shifts B``.
+    """
+    parser.add_argument("--shifts", dest="shifts", default=None, metavar="LIST", action=_ShiftsFlag, help=help)
+    for alias in aliases:
+        parser.add_argument(alias, dest="shifts", default=None, action=_ShiftsFlag, single=True, help=argparse.SUPPRESS)
+
+
+def shifts_arg(args: argparse.Namespace) -> tuple[float, ...] | None:
+    """The parsed ``--shifts`` (None when not given); :class:`ConfigError` for a flag given twice."""
+    from offshift.train import parse_shifts
+
+    problem = getattr(args, "_shifts_problem", None)
+    if problem is not None:
+        raise ConfigError(problem)
+    return None if args.shifts is None else parse_shifts(args.shifts)
+
+
+def algo_overrides(args: argparse.Namespace, flags: dict[str, str]) -> dict[str, Any]:
+    """``--set FIELD=VALUE`` merged with the dedicated flags that set an algorithm Config field
+    (``flags``: field -> flag, e.g. ``{"batch_size": "--batch-size"}``); a flag and ``--set``
+    that disagree are refused."""
+    out = parse_key_values(args.set, "--set")
+    for name, flag in flags.items():
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if name in out and out[name] != value:
+            raise ConfigError(f"{flag} {_flag_value(value)} disagrees with --set {name}={_flag_value(out[name])}")
+        out[name] = value
+    return out
+
+
+def _flag_value(value: Any) -> str:
+    return ",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else str(value)
 
 
 def parse_key_values(items: list[str], flag: str, what: str = "FIELD") -> dict[str, Any]:

@@ -2,9 +2,15 @@
 
     offshift online --algo rrs --env Hopper-v5 --steps 1000000 --seed 0 --out runs/rrs-hopper
     offshift online --algo rrs --env Hopper-v5 --num-critics 7 --shift-range 1.0 ...
-    offshift online --algo td3 --env Humanoid-v5 --reward-shift -5 ...     # no alive bonus
-    offshift online --algo dqn --env MountainCar-v0 --shift -0.5 --steps 100000 ...
-    offshift online --algo rnd --env MiniGrid-FourRooms-7x7-v0 --shift -1.5 ...
+    offshift online --algo td3 --env Humanoid-v5 --shifts=-5 ...            # no alive bonus
+    offshift online --algo dqn --env MountainCar-v0 --shifts=-0.5 --steps 100000 ...
+    offshift online --algo rnd --env MiniGrid-FourRooms-7x7-v0 --shifts=-1.5 ...
+
+``--shifts`` is the algorithm config's ``shifts``, one member per shift: one value for td3, dqn
+and rnd (online collection drives one policy), one per critic pair for rrs; ensemble-td3 and
+bootstrapped-td3 train every critic on the raw reward. The older ``--shift B`` and
+``--reward-shift B`` are hidden spellings of ``--shifts B``. Each flag below sets the Config
+field of its name; the algorithm's Config refuses a field it does not use.
 
 ``--steps`` counts environment steps. Training runs on the shared Trainer (checkpoints,
 ``--resume``, progress bar, CSV logs); evaluation scores the raw task return of the
@@ -17,29 +23,47 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from offshift.commands._shared import accept_negative_lists, canonical_command, format_table, parse_key_values
-from offshift.errors import ConfigError
+from offshift.commands._shared import (
+    accept_negative_lists,
+    add_shifts_flag,
+    algo_overrides,
+    canonical_command,
+    format_table,
+    parse_key_values,
+    shifts_arg,
+)
 
 DESCRIPTION = (
     "Train an online agent (td3, ensemble-td3, bootstrapped-td3, rrs on MuJoCo; dqn, rnd on "
     "MountainCar/MiniGrid) with its reward shift(s), evaluate the raw task return and write a run record."
 )
-ALGOS = ("td3", "ensemble-td3", "bootstrapped-td3", "rrs", "dqn", "rnd")
+
+# Flags that set a field of the algorithm's Config (the field's name is the flag's).
+CONFIG_FLAGS = {
+    "shifts": "--shifts",
+    "batch_size": "--batch-size",
+    "num_critics": "--num-critics",
+    "shift_range": "--shift-range",
+    "switch_every": "--switch-every",
+}
 
 
 def register(subparsers: Any) -> None:
+    from offshift.algos.registry import names
+
     p = subparsers.add_parser("online", help="train TD3/RRS/DQN/RND online", description=DESCRIPTION)
-    p.add_argument("--algo", required=True, choices=ALGOS)
+    p.add_argument("--algo", required=True, choices=names("online"))
     p.add_argument("--env", required=True, metavar="ID", help="gymnasium or MiniGrid id, e.g. Hopper-v5, MiniGrid-FourRooms-7x7-v0")
     p.add_argument("--steps", type=int, required=True, help="environment steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="paper", help="paper (the authors' settings), small, or cleanrl (dqn/rnd)")
-    p.add_argument("--shifts", default=None, metavar="LIST", help="rrs: the K shifts b_k, e.g. --shifts=-0.5,0,0.5")
+    add_shifts_flag(p, "reward shifts b, comma-separated, one member per shift: one for td3/dqn/rnd "
+                       "(paper: DQN -0.5, RND -1.0/-1.5; Humanoid -5 removes the alive bonus), one per critic "
+                       "pair for rrs (e.g. --shifts=-0.5,0,0.5)", aliases=("--shift", "--reward-shift"))
+    p.add_argument("--batch-size", type=int, default=None, help="the algorithm config's batch_size (default: the algorithm's)")
     p.add_argument("--num-critics", type=int, default=None, metavar="K", help="ensemble/bootstrapped/rrs: pairs or heads (default 3)")
     p.add_argument("--shift-range", type=float, default=None, metavar="R", help="rrs: evenly spaced shifts in [-R, R] (default 0.5)")
     p.add_argument("--switch-every", type=int, default=None, help="rrs/ensemble/bootstrapped: env steps between redraws (default 1000)")
-    p.add_argument("--reward-shift", type=float, default=None, metavar="B", help="td3: train on r + B (Humanoid: -5 removes the alive bonus)")
-    p.add_argument("--shift", type=float, default=None, metavar="B", help="dqn/rnd: train on r + B (paper: DQN -0.5, RND -1.0/-1.5)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override an algorithm Config field (repeatable)")
     p.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE", help="training-env keyword (repeatable), e.g. healthy_reward=0")
     p.add_argument("--buffer-size", type=int, default=None, help="replay capacity (default: the algorithm's)")
@@ -59,42 +83,13 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def algo_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The shift flags mapped onto the algorithm's Config fields, with errors naming the flag."""
-    from offshift.train import parse_shifts
+def overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """``--set`` and the Config flags as the algorithm's Config fields (the Config checks what applies)."""
+    from offshift.algos.registry import check_overrides
 
-    algo = args.algo
-    out = parse_key_values(args.set, "--set")
-    if args.reward_shift is not None:
-        if algo != "td3":
-            raise ConfigError(f"--reward-shift applies to td3 (got --algo {algo}; rrs takes --shifts, dqn/rnd --shift)")
-        out["reward_shift"] = args.reward_shift
-    if args.shift is not None:
-        if algo not in ("dqn", "rnd"):
-            hint = "--reward-shift" if algo == "td3" else "--shifts"
-            raise ConfigError(f"--shift applies to dqn and rnd (for --algo {algo} use {hint})")
-        out["shift"] = args.shift
-    if args.shifts is not None:
-        if algo != "rrs":
-            raise ConfigError(
-                f"--shifts applies to rrs (--algo {algo}: "
-                + ("td3 takes --reward-shift" if algo == "td3" else "dqn/rnd take one --shift; run one process per shift"
-                   if algo in ("dqn", "rnd") else "every critic trains on the raw reward")
-                + ")"
-            )
-        out["shifts"] = parse_shifts(args.shifts)
-    if args.shift_range is not None:
-        # only rrs spaces its shifts over [-R, R]; ensemble/bootstrapped critics train on the raw reward
-        if algo != "rrs":
-            raise ConfigError(f"--shift-range applies to rrs (--algo {algo} trains every critic on its one reward)")
-        if args.shifts is not None:
-            raise ConfigError("give --shifts LIST or --shift-range R, not both (--shifts would win silently)")
-    for flag, name in (("num_critics", "num_critics"), ("shift_range", "shift_range"), ("switch_every", "switch_every")):
-        value = getattr(args, flag)
-        if value is not None:
-            if algo in ("td3", "dqn", "rnd"):
-                raise ConfigError(f"--{flag.replace('_', '-')} applies to ensemble-td3, bootstrapped-td3 and rrs")
-            out[name] = value
+    parsed = argparse.Namespace(**{**vars(args), "shifts": shifts_arg(args)})
+    out = algo_overrides(parsed, CONFIG_FLAGS)
+    check_overrides(args.algo, out, "--set")
     return out
 
 
@@ -109,7 +104,7 @@ def build_run(args: argparse.Namespace) -> Any:
         steps=args.steps,
         seed=args.seed,
         preset=args.preset,
-        overrides=algo_overrides(args),
+        overrides=overrides(args),
         env_kwargs=parse_key_values(args.env_kwarg, "--env-kwarg", "KEY"),
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,

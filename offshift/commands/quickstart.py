@@ -66,17 +66,17 @@ def _ints(name: str, text: str) -> list[int]:
     return values
 
 
-def quickstart_overrides(module: Any, steps: int) -> dict[str, Any]:
-    """CQL's behaviour-cloning warm-up (``policy_eval_start``) is cut to a quarter of the run.
+def quickstart_overrides(algo: str, steps: int) -> dict[str, Any]:
+    """An algorithm's warm-ups (its spec's ``warmups``: CQL's behaviour-cloning
+    ``policy_eval_start``) are cut to a quarter of the run.
 
     The small preset's 2,000-update warm-up suits its 20k-50k-update runs; in a 2,000-update
     quickstart it would leave both shifts with the same behaviour-cloned actor, so the
     table could not show a shift's effect. The change is in every record's ``algo_config``.
     """
-    import dataclasses
+    from offshift.algos.registry import spec
 
-    fields = {f.name for f in dataclasses.fields(module.Config)}
-    return {"policy_eval_start": steps // 4} if "policy_eval_start" in fields else {}
+    return {count: steps // 4 for count in spec(algo).warmups}
 
 
 def quickstart(
@@ -93,19 +93,17 @@ def quickstart(
     progress: bool | None = None,
 ) -> list[Any]:
     """Train every (algorithm, seed) with all ``shifts`` as members; return all run records."""
-    from offshift.algos.registry import algorithm_module
+    from offshift.algos.registry import spec
     from offshift.data.io import load
-    from offshift.train import OfflineRunConfig, TrainerConfig, build_algo_config, train_offline
+    from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
 
     for algo in algos:
-        algorithm_module(algo, kind="offline")  # fail fast on a bad name, before any training
+        spec(algo, kind="offline")  # fail fast on a bad name, before any training
     dataset = dataset or default_dataset()
     data = load(dataset)
     records = []
     for algo in algos:
-        module = algorithm_module(algo, kind="offline")
-        overrides = quickstart_overrides(module, steps)
-        algo_config, _ = build_algo_config(module, "small", overrides, None)
+        overrides = quickstart_overrides(algo, steps)
         for seed in seeds:
             run = OfflineRunConfig(
                 algo=algo,
@@ -116,7 +114,6 @@ def quickstart(
                 overrides=overrides,
                 trainer=TrainerConfig(
                     steps=steps,
-                    batch_size=algo_config.batch_size,
                     seed=seed,
                     eval_every=max(1, steps // 2),
                     eval_episodes=eval_episodes,

@@ -14,10 +14,12 @@ from typing import Any
 
 from offshift.commands._shared import (
     accept_negative_lists,
+    add_shifts_flag,
+    algo_overrides,
     canonical_command,
     format_table,
-    parse_key_values,
     set_threads,
+    shifts_arg,
 )
 from offshift.errors import ConfigError
 
@@ -28,16 +30,13 @@ DESCRIPTION = (
 
 
 def register(subparsers: Any) -> None:
+    from offshift.algos.registry import names
+
     p = subparsers.add_parser("train", help="train BCQ/CQL offline on (shifted) data", description=DESCRIPTION)
-    p.add_argument("--algo", required=True, help="offline algorithm: bcq or cql")
+    p.add_argument("--algo", required=True, help=f"offline algorithm: {', '.join(names('offline'))}")
     p.add_argument("--dataset", required=True, metavar="ID_OR_PATH", help="dataset card name, Minari id, or .hdf5/.npz path")
-    p.add_argument("--shift", default=None, metavar="B", help="one reward shift b (default 0)")
-    p.add_argument(
-        "--shifts",
-        default=None,
-        metavar="LIST",
-        help="comma-separated shifts trained side by side, e.g. 0,1,8,20,50,-8",
-    )
+    add_shifts_flag(p, "reward shifts b, comma-separated, one member per shift trained side by side "
+                       "(default 0), e.g. --shifts=0,1,8,20,50,-8")
     p.add_argument("--scale", default="1", metavar="K", help="reward scale k in k*r + b (default 1)")
     p.add_argument("--terminal-mode", default="plain", help="plain (the paper's shift) or absorbing (policy-invariant)")
     p.add_argument("--gamma", default=None, help="discount for the absorbing relabel / init offset (default: the algorithm's)")
@@ -54,7 +53,8 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--steps", type=int, required=True, help="gradient updates")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch-size", type=int, default=None, help="default: the algorithm's (BCQ 100, CQL 256)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="the algorithm config's batch_size (default: the algorithm's, BCQ 100, CQL 256)")
     p.add_argument("--eval-every", type=int, default=5000, help="evaluate every N steps (and at the end); 0 = only at the end")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=5000, help="0 = only at the end")
@@ -83,41 +83,20 @@ def _float(name: str, text: str | None) -> float | None:
 
 
 def build_run(args: argparse.Namespace) -> Any:
-    from offshift.train import (
-        OfflineRunConfig,
-        TrainerConfig,
-        build_algo_config,
-        check_overrides,
-        parse_shifts,
-        resolve_device,
-    )
-    from offshift.algos.registry import algorithm_module
+    from offshift.algos.registry import check_overrides, make_config, spec
+    from offshift.train import OfflineRunConfig, TrainerConfig, resolve_device
 
-    module = algorithm_module(args.algo, kind="offline")  # unknown algorithm -> ConfigError
-    if args.shift is not None and args.shifts is not None:
-        raise ConfigError("give --shift B or --shifts LIST, not both")
-    if args.shifts is not None:
-        shifts = parse_shifts(args.shifts)
-    elif args.shift is not None:
-        shifts = (_float("--shift", args.shift),)
-    else:
-        shifts = (0.0,)
+    algo = spec(args.algo, kind="offline")  # unknown algorithm -> ConfigError
+    shifts = shifts_arg(args) or (0.0,)
     resolve_device(args.device)  # --device cuda without CUDA -> ConfigError before any loading
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")
-    overrides = parse_key_values(args.set, "--set")
-    if args.batch_size is not None:
-        # One batch size: the algorithm's config (recorded) and the Trainer's sampler agree.
-        if "batch_size" in overrides and overrides["batch_size"] != args.batch_size:
-            raise ConfigError(f"--batch-size {args.batch_size} disagrees with --set batch_size={overrides['batch_size']}")
-        overrides["batch_size"] = args.batch_size
-    check_overrides(module, overrides, "--set")
+    overrides = algo_overrides(args, {"batch_size": "--batch-size"})  # one batch size: the algorithm config's
+    check_overrides(algo, overrides, "--set")
     gamma = _float("--gamma", args.gamma)
-    algo_config, _ = build_algo_config(module, args.preset, overrides, gamma)
-    batch_size = getattr(algo_config, "batch_size", 256)
+    make_config(algo, args.preset, {**overrides, **({} if gamma is None else {"gamma": gamma})})  # fail before loading
     trainer = TrainerConfig(
         steps=args.steps,
-        batch_size=batch_size,
         seed=args.seed,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
