@@ -56,9 +56,11 @@ def _tiny(name):
 
 
 def test_names_and_kinds():
-    assert names("offline") == ("bcq", "cql")
+    assert names() == tuple(s.name for s in registry.SPECS) and len(set(names())) == len(names())
+    assert {"bcq", "cql"} <= set(names("offline"))  # a new algorithm adds its name, this test stays
     assert names("online") == ("td3", "ensemble-td3", "bootstrapped-td3", "rrs", "dqn", "rnd")
     assert names("online", "discrete") == ("dqn", "rnd")
+    assert all(spec(n).kind == k for k in registry.KINDS for n in names(k))
     assert [s.name for s in registry.SPECS if s.ensemble] == ["ensemble-td3", "bootstrapped-td3", "rrs"]
     with pytest.raises(ConfigError, match="unknown algorithm 'sac'"):
         spec("sac")
