@@ -38,7 +38,10 @@ def test_defaults_are_the_authors():
     assert (c.actor_lr_schedule, c.actor_lr_decay_steps) == ("cosine", 1_000_000)
     assert (c.batch_size, c.gamma, c.tau, c.expectile, c.beta, c.exp_adv_max) == (256, 0.99, 0.005, 0.7, 3.0, 100.0)
     assert (c.log_std_min, c.log_std_max, c.network_init) == (-5.0, 2.0, "orthogonal")
-    assert iql.BUDGET_FIELDS == ("actor_lr_decay_steps",)
+    # the release's cosine schedule spans the whole run (train_offline.py:26, 91): the registry
+    # line declares the field, so the runner sets it to --steps unless given
+    from offshift.algos.registry import spec as algorithm_spec
+    assert algorithm_spec("iql").budget_fields == ("actor_lr_decay_steps",)
 
 
 def test_presets_paper_is_the_release_and_small_is_narrower_at_the_same_depth():
@@ -310,16 +313,12 @@ def test_init_offsets_shift_every_critic_its_target_and_v_at_construction():
 
 
 def test_train_offline_runs_iql_with_shift_via_init(tmp_path):
-    """IQL in the offline runner through its spec (the registry line, here local): a sweep with
-    --shift-via init, and the cosine schedule's length set to the run's budget."""
+    """IQL in the offline runner through its registry line: a sweep with --shift-via init, and
+    the cosine schedule's length set to the run's budget."""
     from test_train import pendulum_data
 
-    from offshift.algos.registry import AlgorithmSpec
     from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
 
-    spec = AlgorithmSpec(name="iql", kind="offline", action_space="continuous", module=iql,
-                         budget_fields=iql.BUDGET_FIELDS)
-    assert set(spec.reads) <= set(spec.config_fields)
     run = OfflineRunConfig(
         algo="iql", dataset="<test>", shifts=(0.0, 8.0), terminal_mode="absorbing", shift_via="init",
         trainer=TrainerConfig(steps=6, seed=1, eval_every=0, eval_episodes=1, checkpoint_every=3, log_every=3),
@@ -327,7 +326,7 @@ def test_train_offline_runs_iql_with_shift_via_init(tmp_path):
         overrides={"actor_hidden": (8,), "critic_hidden": (8,), "value_hidden": (8,), "batch_size": 16},
         max_episode_steps=5,
     )
-    records = train_offline(run, tmp_path, data=pendulum_data(episodes=2, length=10), spec=spec, progress=False)
+    records = train_offline(run, tmp_path, data=pendulum_data(episodes=2, length=10), progress=False)
     assert [r.shift for r in records] == [0.0, 8.0] and {r.shift_via for r in records} == {"init"}
     assert {r.algo_config["actor_lr_decay_steps"] for r in records} == {6}  # the schedule spans the run
     assert {r.algo_config["batch_size"] for r in records} == {16}

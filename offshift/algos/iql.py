@@ -114,7 +114,9 @@ class Config:
     before it is incremented); ``constant``: plain Adam (learner.py:89-90)."""
     actor_lr_decay_steps: int = 1_000_000
     """T, the schedule's length: the run's budget in the release (train_offline.py:26 max_steps
-    default int(1e6), passed at :91 to learner.py:86). After T updates the actor's lr is 0."""
+    default int(1e6), passed at :91 to learner.py:86). After T updates the actor's lr is 0.
+    The registry line declares it a budget field: the runner sets it to the run's --steps unless
+    given, so the schedule spans the run as in the release."""
     batch_size: int = 256
     """Minibatch size the Trainer samples (train_offline.py:25 batch_size 256)."""
     gamma: float = 0.99
@@ -169,10 +171,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "small": {"actor_hidden": (64, 64), "critic_hidden": (64, 64), "value_hidden": (64, 64)},
 }
 
-# Config fields that count the run's own budget: the release's cosine schedule spans the whole
-# run (train_offline.py:26, 91). The registry line declares them (budget_fields), so that the
-# runner sets them to --steps unless given; the default (1e6) is the release's budget.
-BUDGET_FIELDS: tuple[str, ...] = ("actor_lr_decay_steps",)
 
 
 def actor_lr_at(config: Config, update: int) -> float:

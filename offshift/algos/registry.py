@@ -129,6 +129,8 @@ SPECS: tuple[AlgorithmSpec, ...] = (
     AlgorithmSpec(name="bcq", kind="offline", action_space="continuous", module="offshift.algos.bcq"),
     AlgorithmSpec(name="cql", kind="offline", action_space="continuous", module="offshift.algos.cql",
                   warmups={"policy_eval_start": "policy_eval_fraction"}),
+    AlgorithmSpec(name="iql", kind="offline", action_space="continuous", module="offshift.algos.iql",
+                  budget_fields=("actor_lr_decay_steps",)),
     AlgorithmSpec(name="td3", kind="online", action_space="continuous", module="offshift.algos.td3",
                   implied={"variant": "td3"}, collector_fields=("mask_prob",)),
     AlgorithmSpec(name="ensemble-td3", kind="online", action_space="continuous", module="offshift.algos.td3",
