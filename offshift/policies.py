@@ -1,6 +1,6 @@
 """Behaviour policies from training runs: export a checkpoint's actor to the ``.npz`` format.
 
-The format (see :mod:`offshift.data.generate`) is read with ``numpy.load(allow_pickle=False)``,
+The format (see :mod:`offshift.data.npz_actor`) is read with ``numpy.load(allow_pickle=False)``,
 so a dataset card's policy never unpickles anything; checkpoints are read with
 ``torch.load(weights_only=True)``.
 """
@@ -49,7 +49,7 @@ def actor_layers(checkpoint: str | os.PathLike[str], *, head: int = 0) -> list[t
 def export_actor(checkpoint: str | os.PathLike[str], out: str | os.PathLike[str], *, head: int = 0,
                  force: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
     """Write member ``head`` of the checkpoint's actor as a relu/tanh ``.npz`` actor (atomically)."""
-    from offshift.data.generate import save_actor_npz
+    from offshift.data.npz_actor import save_actor_npz
 
     out = Path(out)
     if out.is_dir():  # --force replaces a file, never a folder and everything in it
