@@ -35,7 +35,6 @@ tasks.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium as gym
@@ -52,10 +51,6 @@ SMALL_FOUR_ROOMS = {"MiniGrid-FourRooms-7x7-v0": 7, "MiniGrid-FourRooms-9x9-v0":
 # Channel maxima of MiniGrid's cell encoding (minigrid.core.constants): OBJECT_TO_IDX goes
 # up to 'agent' = 10, COLOR_TO_IDX up to 'grey' = 5, STATE_TO_IDX up to 'locked' = 2.
 _MINIGRID_CHANNEL_MAX = np.array([10.0, 5.0, 2.0], dtype=np.float32)
-
-CONTINUOUS_ALGOS = ("td3", "ensemble-td3", "bootstrapped-td3", "rrs")
-DISCRETE_ALGOS = ("dqn", "rnd")
-
 
 def is_minigrid(env_id: str) -> bool:
     return env_id.startswith(MINIGRID_PREFIXES)
@@ -181,24 +176,6 @@ def make_env(
 
 def env_spaces(env: gym.Env) -> Spaces:
     return Spaces.from_gym(env.observation_space, env.action_space)
-
-
-def check_algorithm_spaces(algo: str, spaces: Spaces, env_id: str) -> None:
-    """A continuous algorithm needs a Box action space, a discrete one a Discrete space."""
-    if algo in CONTINUOUS_ALGOS and spaces.discrete:
-        raise ConfigError(
-            f"algorithm '{algo}' needs a continuous (Box) action space but '{env_id}' has "
-            f"{spaces.action_dim} discrete actions; use one of {', '.join(DISCRETE_ALGOS)}"
-        )
-    if algo in DISCRETE_ALGOS and not spaces.discrete:
-        raise ConfigError(
-            f"algorithm '{algo}' needs a discrete action space but '{env_id}' has a continuous "
-            f"{spaces.action_dim}-dimensional one; use one of {', '.join(CONTINUOUS_ALGOS)}"
-        )
-    if not spaces.discrete:
-        assert spaces.action_low is not None and spaces.action_high is not None
-        if not all(math.isfinite(x) for x in (*spaces.action_low, *spaces.action_high)):
-            raise ConfigError(f"'{env_id}' has an unbounded action space; '{algo}' needs finite action bounds")
 
 
 def _one_line(exc: BaseException) -> str:

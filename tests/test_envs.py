@@ -10,7 +10,6 @@ import pytest
 from offshift.envs import (
     MINIGRID_INSTALL_HINT,
     MiniGridMLPObservation,
-    check_algorithm_spaces,
     env_spaces,
     make_env,
 )
@@ -91,16 +90,3 @@ def test_missing_minigrid_gives_install_hint(monkeypatch):
 def test_bad_env_kwargs():
     with pytest.raises(ConfigError, match="env_kwargs"):
         make_env("Hopper-v5", env_kwargs={"no_such_option": 1})
-
-
-def test_algorithm_and_action_space_must_agree():
-    discrete = env_spaces(make_env("MountainCar-v0"))
-    continuous = env_spaces(make_env("Hopper-v5"))
-    for algo in ("td3", "rrs", "ensemble-td3", "bootstrapped-td3"):
-        with pytest.raises(ConfigError, match="continuous"):
-            check_algorithm_spaces(algo, discrete, "MountainCar-v0")
-        check_algorithm_spaces(algo, continuous, "Hopper-v5")
-    for algo in ("dqn", "rnd"):
-        with pytest.raises(ConfigError, match="discrete"):
-            check_algorithm_spaces(algo, continuous, "Hopper-v5")
-        check_algorithm_spaces(algo, discrete, "MountainCar-v0")
