@@ -29,9 +29,9 @@ _API: dict[str, tuple[str, str]] = {
     "save": ("offshift.data.io", "save"),
     "Transitions": ("offshift.data.transitions", "Transitions"),
     # training
-    "TrainerConfig": ("offshift.train", "TrainerConfig"),
-    "OfflineRunConfig": ("offshift.train", "OfflineRunConfig"),
-    "train_offline": ("offshift.train", "train_offline"),
+    "TrainerConfig": ("offshift.trainer", "TrainerConfig"),
+    "OfflineRunConfig": ("offshift.offline", "OfflineRunConfig"),
+    "train_offline": ("offshift.offline", "train_offline"),
     "OnlineRunConfig": ("offshift.online", "OnlineRunConfig"),
     "train_online": ("offshift.online", "train_online"),
     # results
@@ -74,7 +74,7 @@ class _CallableModule(types.ModuleType):
 
 def _callable_submodule(name: str) -> property:
     # Why a module and not the function: the import system sets ``offshift.<name>`` to the
-    # submodule the first time anything imports it (offshift.train imports offshift.relabel),
+    # submodule the first time anything imports it (offshift.offline imports offshift.relabel),
     # so a plain function attribute would be replaced by the module depending on import order;
     # and ``import offshift.evaluate as ev`` or ``mock.patch("offshift.evaluate.make_env")``
     # must keep reaching the module.

@@ -1,7 +1,7 @@
 """Online training: a collector feeding the shared Buffer, on the shared Trainer.
 
 The :class:`Collector` is the only difference between offline and online training
-(:class:`offshift.train.Trainer` calls ``collect(agent, buffer, steps)`` before its
+(:class:`offshift.trainer.Trainer` calls ``collect(agent, buffer, steps)`` before its
 updates). It
 
 * acts with ``agent.explore(obs, step=t)`` -- or uniformly at random while
@@ -52,7 +52,16 @@ from offshift.buffer import Buffer, check_memory, memory_estimate
 from offshift.envs import env_spaces, make_env
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.relabel import check_shift_args, shifted_rewards
-from offshift.train import EpisodeStats, TrainerConfig, check_warmup
+from offshift.trainer import (
+    BUFFER_SEED_STREAM,
+    EpisodeStats,
+    Trainer,
+    TrainerConfig,
+    check_warmup,
+    derive_seed,
+    extendable_key,
+    resolve_device,
+)
 
 _RESET_STREAM = 1
 _ACTION_STREAM = 2
@@ -388,7 +397,6 @@ def train_online(
     """Build the run, train it on the shared Trainer and return its :class:`RunRecord` (one policy)."""
     from offshift.evaluate import EvalSpec, reference_scores
     from offshift.records import RunRecord, config_hash
-    from offshift.train import BUFFER_SEED_STREAM, Trainer, derive_seed, extendable_key, resolve_device
 
     device = resolve_device(run.device)
     setup = build(

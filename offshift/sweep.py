@@ -625,7 +625,8 @@ def _train(job: Job, out: Path, command: str | None, *, allow_reshift: bool = Fa
     p = dict(job.params)
     p["overrides"] = _tuples(p["overrides"])
     if job.kind == "offline":
-        from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
+        from offshift.offline import OfflineRunConfig, train_offline
+        from offshift.trainer import TrainerConfig
 
         trainer = TrainerConfig(**p.pop("trainer"))  # the batch size is the algorithm config's
         run = OfflineRunConfig(trainer=trainer, **{**p, "shifts": tuple(p["shifts"])})

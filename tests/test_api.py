@@ -55,9 +55,10 @@ def test_import_offshift_loads_no_heavy_package(tmp_path):
 def test_every_public_name_resolves_to_its_object():
     from offshift.data.io import load, save
     from offshift.errors import ConfigError, DatasetError, OffshiftError
+    from offshift.offline import OfflineRunConfig, train_offline
     from offshift.online import OnlineRunConfig, train_online
     from offshift.records import RunRecord, load_records
-    from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
+    from offshift.trainer import TrainerConfig
 
     expected = {
         "load": load, "save": save, "train_offline": train_offline, "OfflineRunConfig": OfflineRunConfig,

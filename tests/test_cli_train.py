@@ -160,7 +160,8 @@ def test_real_algorithms_resume_exactly(tmp_path, algo):
     """BCQ and CQL (tiny nets) on the shared Trainer: crash + resume == uninterrupted, bit for bit."""
     from test_train import agent_state, assert_same_tensors, pendulum_data
 
-    from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
+    from offshift.offline import OfflineRunConfig, train_offline
+    from offshift.trainer import TrainerConfig
 
     data = pendulum_data(episodes=3, length=20)
     overrides = {"bcq": {"actor_hidden": (16, 16), "critic_hidden": (16, 16), "vae_hidden": (16, 16),

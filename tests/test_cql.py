@@ -114,7 +114,7 @@ def test_warmup_fraction_resolves_against_the_budget_and_an_explicit_count_wins(
 
 
 def test_check_warmup_names_the_field_and_the_numbers():
-    from offshift.train import check_warmup
+    from offshift.trainer import check_warmup
 
     check_warmup("cql.policy_eval_start", 240, 3000)
     check_warmup("cql.policy_eval_start", 0, 1)

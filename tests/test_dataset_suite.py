@@ -15,7 +15,7 @@ from offshift.data.cards import PolicyInfo, get_card, load_card
 from offshift.data.npz_actor import NpzActor, save_actor_npz
 from offshift.errors import ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, train_online
-from offshift.train import list_checkpoints
+from offshift.trainer import list_checkpoints
 
 TINY_TD3 = {"hidden": (16, 16), "start_steps": 100, "batch_size": 16}
 POLICY_INFO = {"command": "offshift online --algo td3 --env Pendulum-v1 --steps 300", "steps": 300, "seed": 0,

@@ -42,7 +42,7 @@ def train_args(data: Path, out: Path, *extra: str, steps: int = 6) -> list[str]:
 # -- checkpoints ------------------------------------------------------------------------
 def _stop_after(monkeypatch, step: int) -> None:
     """Make the trainer raise Ctrl-C once ``step`` is done (after its checkpoint)."""
-    import offshift.train as tr
+    import offshift.trainer as tr
 
     original = tr.Trainer._save_checkpoint
 
@@ -158,7 +158,7 @@ def test_unwritable_out_folder_is_one_line_and_leaves_no_files(pendulum_file, tm
 def test_disk_full_mid_run_keeps_the_last_checkpoint(pendulum_file, tmp_path, capsys, monkeypatch):
     import builtins
 
-    import offshift.train as tr
+    import offshift.trainer as tr
 
     out = tmp_path / "out"
     writes = []
@@ -209,7 +209,8 @@ def test_library_path_uses_the_algorithms_batch_size(tmp_path):
     from test_train import pendulum_data
 
     from offshift.errors import ConfigError
-    from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
+    from offshift.offline import OfflineRunConfig, train_offline
+    from offshift.trainer import TrainerConfig
 
     data = pendulum_data(episodes=2, length=10)
     tiny = {"actor_hidden": (8, 8), "critic_hidden": (8, 8), "vae_hidden": (8, 8), "num_eval_actions": 2,

@@ -317,7 +317,8 @@ def test_train_offline_runs_iql_with_shift_via_init(tmp_path):
     the cosine schedule's length set to the run's budget."""
     from test_train import pendulum_data
 
-    from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
+    from offshift.offline import OfflineRunConfig, train_offline
+    from offshift.trainer import TrainerConfig
 
     run = OfflineRunConfig(
         algo="iql", dataset="<test>", shifts=(0.0, 8.0), terminal_mode="absorbing", shift_via="init",

@@ -17,7 +17,7 @@ from offshift.cli import main as cli_main
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, build, train_online
 from offshift.relabel import shifted_rewards
-from offshift.train import list_checkpoints
+from offshift.trainer import list_checkpoints
 
 
 def target(agent, b):
@@ -150,7 +150,7 @@ def test_bootstrap_masks_are_bernoulli_half():
 
 def test_random_warmup_then_policy_actions():
     from offshift.algos.base import OnlineAgent
-    from offshift.train import Collector as CollectorProtocol
+    from offshift.trainer import Collector as CollectorProtocol
 
     s = _setup("td3", "Hopper-v5", start_steps=30)
     assert isinstance(s.collector, CollectorProtocol) and isinstance(s.agent, OnlineAgent)

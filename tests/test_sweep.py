@@ -245,7 +245,7 @@ def test_a_full_disk_stops_the_sweep_with_one_line(tmp_path, capsys, monkeypatch
 
     from cli_helpers import assert_one_line_error, run_cli
 
-    import offshift.train
+    import offshift.trainer
 
     calls = []
 
@@ -255,7 +255,7 @@ def test_a_full_disk_stops_the_sweep_with_one_line(tmp_path, capsys, monkeypatch
             raise OSError(errno.ENOSPC, "No space left on device", str(file))
         return builtins.open(file, mode, *args, **kwargs)
 
-    monkeypatch.setattr(offshift.train, "open", full_disk_open, raising=False)
+    monkeypatch.setattr(offshift.trainer, "open", full_disk_open, raising=False)
     spec = write_spec(tmp_path / "s.toml", seeds=(0, 1, 2))
     res = tmp_path / "res"
     code, _, err = run_cli(["sweep", str(spec), "--results", str(res)], capsys)

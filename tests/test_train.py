@@ -21,21 +21,20 @@ import torch
 
 from offshift.algos.registry import AlgorithmSpec
 from offshift.buffer import Buffer
+from offshift.commands._shared import parse_shifts
 from offshift.data.transitions import DatasetMeta, Transitions, episode_starts_from_flags
 from offshift.errors import CheckpointError, ConfigError, TrainingError
 from offshift.evaluate import EvalSpec
 from offshift.nets import VectorizedMLP, expand_members, member_generators, soft_update
+from offshift.offline import OfflineRunConfig, train_offline
 from offshift.records import RunRecord
 from offshift.relabel import shifted_rewards
-from offshift.train import (
+from offshift.trainer import (
     EpisodeStats,
-    OfflineRunConfig,
     Trainer,
     TrainerConfig,
     list_checkpoints,
     load_checkpoint,
-    parse_shifts,
-    train_offline,
 )
 
 
@@ -477,7 +476,7 @@ def test_trainer_config_hash_fields():
 
 
 def test_trainer_batch_size_is_the_runners_and_a_hand_driven_one_may_not_disagree(tmp_path):
-    from offshift.train import _one_batch_size
+    from offshift.trainer import _one_batch_size
 
     assert _one_batch_size(64, None) == 64 and _one_batch_size(None, 8) == 8 and _one_batch_size(8, 8) == 8
     assert TrainerConfig(steps=1, batch_size=8).hand_batch_size == 8 and TrainerConfig(steps=1).hand_batch_size is None

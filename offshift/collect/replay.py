@@ -54,7 +54,7 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
 
     from offshift.envs import make_env
     from offshift.online import _RESET_STREAM
-    from offshift.train import CHECKPOINT_FORMAT
+    from offshift.trainer import CHECKPOINT_FORMAT
 
     where = str(card.path or card.name)
     path = Path(checkpoint).expanduser() if checkpoint is not None else card.checkpoint_path

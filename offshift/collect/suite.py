@@ -138,7 +138,7 @@ def _eval_episodes(run_dir: Path) -> int | None:
 def pick_policies(run_dir: str | os.PathLike[str], *, expert_step: int | None = None,
                   medium_step: int | None = None) -> tuple[Pick, Pick]:
     """``(medium, expert)`` from the run's evaluations and checkpoints (rule: module docstring)."""
-    from offshift.train import list_checkpoints
+    from offshift.trainer import list_checkpoints
 
     run_dir = Path(run_dir)
     evaluated = read_eval(run_dir)

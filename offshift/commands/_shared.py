@@ -7,11 +7,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import shlex
-from typing import Any
+from typing import TYPE_CHECKING, Any, Iterable
 
 from offshift.errors import ConfigError
+
+if TYPE_CHECKING:
+    from offshift.records import RunRecord
 
 # Set on the parsed namespace by the CLI itself, not options a user gave.
 _NOT_OPTIONS = ("func", "command", "command_line", "_shifts_flag", "_shifts_problem")
@@ -60,12 +64,29 @@ def add_shifts_flag(parser: argparse.ArgumentParser, help: str, *, aliases: tupl
 
 def shifts_arg(args: argparse.Namespace) -> tuple[float, ...] | None:
     """The parsed ``--shifts`` (None when not given); :class:`ConfigError` for a flag given twice."""
-    from offshift.train import parse_shifts
-
     problem = getattr(args, "_shifts_problem", None)
     if problem is not None:
         raise ConfigError(problem)
     return None if args.shifts is None else parse_shifts(args.shifts)
+
+
+def parse_shifts(text: str) -> tuple[float, ...]:
+    """``"0,1,8,-8"`` -> ``(0.0, 1.0, 8.0, -8.0)``; :class:`ConfigError` naming the bad item."""
+    items = [s.strip() for s in text.split(",")]
+    out = []
+    for s in items:
+        try:
+            v = float(s)
+        except ValueError:
+            raise ConfigError(f"--shifts: '{s}' is not a number (expected a comma-separated list like 0,1,8,-8)") from None
+        if not math.isfinite(v):
+            raise ConfigError(f"--shifts: '{s}' is not a finite number")
+        if v in out:  # -0 == 0: one shift, one run key
+            same = items[out.index(v)]
+            twice = f"'{s}' appears twice" if same == s else f"'{same}' and '{s}' are the same shift"
+            raise ConfigError(f"--shifts: {twice}; each shift trains once")
+        out.append(v)
+    return tuple(out)
 
 
 def algo_overrides(args: argparse.Namespace, flags: dict[str, str]) -> dict[str, Any]:
@@ -128,8 +149,6 @@ def set_threads(threads: int | None) -> None:
 
 def format_table(records: list[Any]) -> str:
     """A small fixed-width table: dataset, algo, shift, seed, normalized score, raw return, status."""
-    from offshift.train import iter_records
-
     rows = list(iter_records(records))
     head = ("dataset", "algo", "shift", "mode", "seed", "score", "return", "status")
     lines = [
@@ -148,3 +167,18 @@ def format_table(records: list[Any]) -> str:
     widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
     fmt = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
     return "\n".join([fmt(head), fmt(tuple("-" * w for w in widths)), *map(fmt, lines)])
+
+
+def iter_records(records: Iterable[RunRecord]) -> Iterable[dict[str, Any]]:
+    """Rows for a table: dataset, algorithm, shift, seed, normalized score, raw return, status."""
+    for r in records:
+        yield {
+            "dataset": (r.dataset.dataset_id or r.dataset.source) if r.dataset else r.env_id,
+            "algorithm": r.algorithm,
+            "shift": r.shift,
+            "terminal_mode": r.terminal_mode,
+            "seed": r.seed,
+            "normalized_score": r.final_score,
+            "return": r.final_return,
+            "status": r.status,
+        }

@@ -95,7 +95,7 @@ def overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def build_run(args: argparse.Namespace) -> Any:
     from offshift.online import OnlineRunConfig
-    from offshift.train import resolve_device
+    from offshift.trainer import resolve_device
 
     resolve_device(args.device)
     return OnlineRunConfig(

@@ -95,7 +95,8 @@ def quickstart(
     """Train every (algorithm, seed) with all ``shifts`` as members; return all run records."""
     from offshift.algos.registry import spec
     from offshift.data.io import load
-    from offshift.train import OfflineRunConfig, TrainerConfig, train_offline
+    from offshift.offline import OfflineRunConfig, train_offline
+    from offshift.trainer import TrainerConfig
 
     for algo in algos:
         spec(algo, kind="offline")  # fail fast on a bad name, before any training
@@ -128,8 +129,7 @@ def quickstart(
 
 
 def run(args: argparse.Namespace) -> int:
-    from offshift.commands._shared import format_table, set_threads
-    from offshift.train import parse_shifts
+    from offshift.commands._shared import format_table, parse_shifts, set_threads
 
     if args.threads < 1:
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")

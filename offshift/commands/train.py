@@ -84,7 +84,8 @@ def _float(name: str, text: str | None) -> float | None:
 
 def build_run(args: argparse.Namespace) -> Any:
     from offshift.algos.registry import check_overrides, make_config, spec
-    from offshift.train import OfflineRunConfig, TrainerConfig, resolve_device
+    from offshift.offline import OfflineRunConfig
+    from offshift.trainer import TrainerConfig, resolve_device
 
     algo = spec(args.algo, kind="offline")  # unknown algorithm -> ConfigError
     shifts = shifts_arg(args) or (0.0,)
@@ -121,7 +122,7 @@ def build_run(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from offshift.train import train_offline
+    from offshift.offline import train_offline
 
     run_config = build_run(args)
     set_threads(args.threads)
