@@ -1,4 +1,5 @@
-"""Floors that run one way: the data layer imports nothing above it, and no import cycle exists.
+"""Floors that run one way: the data layer imports nothing above it, no import cycle exists, and
+the loop (trainer.py) imports neither run that drives it (offline.py, online.py) nor a command.
 
 The rules and the graph come from ``scripts/import_graph.py`` (ast, every import, module and
 function level). Cycles count function-level imports too: the one cycle the package had,
@@ -60,6 +61,31 @@ def test_dataset_making_sits_above_the_trainer():
     assert not below, f"modules below collect/ import it: {below}"
 
 
+TRAINER = "offshift.trainer"
+ABOVE_THE_TRAINER = ("offshift.offline", "offshift.online", "offshift.commands")
+"""The runs that hand their pieces to the loop, and the CLI above them (DESIGN.md's floors)."""
+
+
+def _under(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def trainer_violations(edges) -> list:
+    """The loop importing a run (offline, online) or a command, at module or function level."""
+    return [e for e in edges if e.source == TRAINER and any(_under(e.target, a) for a in ABOVE_THE_TRAINER)]
+
+
+def test_the_trainer_imports_no_run_and_no_command():
+    """The one loop stands below the two runs that drive it: offline.py and online.py import
+    trainer.py, never the other way round, and neither does it reach a command."""
+    files, edges = ig.collect(ROOT / "offshift")
+    assert {TRAINER, "offshift.offline", "offshift.online"} <= set(files)
+    bad = trainer_violations(edges)
+    assert not bad, f"offshift/trainer.py imports above itself: {_describe(bad)}"
+    # and the runs do stand on it: the rule is not vacuous
+    assert {e.source for e in edges if e.target == TRAINER} >= {"offshift.offline", "offshift.online"}
+
+
 def _package(tmp_path: Path, files: dict[str, str]) -> Path:
     root = tmp_path / "offshift"
     for rel, text in {"__init__.py": "", "data/__init__.py": "", **files}.items():
@@ -110,3 +136,22 @@ def test_script_check_exit_status(tmp_path, planted, code):
                          timeout=60)
     assert out.returncode == code, out.stdout + out.stderr
     assert ("offshift.data.a -> offshift.train" in out.stdout) == planted
+
+
+def test_planted_trainer_imports_are_found(tmp_path):
+    root = _package(tmp_path, {
+        "trainer.py": """
+            import offshift.evaluate                  # below the loop: allowed
+            from offshift.online import Y             # module level
+            def f():
+                from offshift.commands import train   # function level: counts
+            """,
+        "offline.py": "from offshift.trainer import T\n",    # a run on the loop: allowed
+        "online.py": "from offshift import trainer\nY = 1\n",
+        "evaluate.py": "",
+        "commands/__init__.py": "",
+        "commands/train.py": "from offshift.offline import run\n",  # a command on a run: allowed
+    })
+    _, edges = ig.collect(root)
+    bad = sorted((e.source, e.target, e.function_level) for e in trainer_violations(edges))
+    assert bad == [("offshift.trainer", "offshift.commands.train", True), ("offshift.trainer", "offshift.online", False)]
