@@ -10,11 +10,11 @@ import re
 import shutil
 import socket
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from offshift.errors import OffshiftError
-
 
 # errnos that mean "this folder cannot take the output": no write, whatever is retried.
 UNWRITABLE = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM)

@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Union
+from typing import Any
 
 import numpy as np
 import torch
@@ -43,7 +44,7 @@ from offshift.errors import ConfigError
 ActFn = Callable[[torch.Tensor], torch.Tensor]
 """``[P, B, *obs] float32 -> [P, B, *act]`` (float for Box actions, integer for Discrete)."""
 
-EnvSource = Union[str, Callable[[], Any]]
+EnvSource = str | Callable[[], Any]
 """A gymnasium id, or a zero-argument factory returning a ready env (wrappers applied)."""
 
 # D4RL's reference returns (d4rl/infos.py, REF_MIN_SCORE / REF_MAX_SCORE, identical for
@@ -82,7 +83,7 @@ class References:
         return {"min_score": self.min_score, "max_score": self.max_score, "source": self.source}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "References":
+    def from_dict(cls, d: Mapping[str, Any]) -> References:
         return cls(min_score=float(d["min_score"]), max_score=float(d["max_score"]), source=str(d["source"]))
 
 
@@ -120,7 +121,8 @@ def episode_seeds(seed: int, episodes: int) -> tuple[int, ...]:
     )
 
 
-def make_env(env: EnvSource, *, env_kwargs: Mapping[str, Any] | None = None, max_episode_steps: int | None = None) -> Any:
+def make_env(env: EnvSource, *, env_kwargs: Mapping[str, Any] | None = None,
+             max_episode_steps: int | None = None) -> Any:
     """One env from an id (:func:`offshift.envs.make_env`: MiniGrid ids get their MLP encoding,
     unknown ids a :class:`ConfigError`) or from a zero-argument factory."""
     import gymnasium as gym
@@ -237,7 +239,8 @@ def evaluate(
     from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
     if num_policies < 1 or episodes < 1 or max_envs < 1:
-        raise ConfigError(f"num_policies, episodes and max_envs must be >= 1, got {num_policies}, {episodes}, {max_envs}")
+        raise ConfigError(f"num_policies, episodes and max_envs must be >= 1, got {num_policies}, "
+                          f"{episodes}, {max_envs}")
     P, E = int(num_policies), int(episodes)
     W = min(E, max(1, max_envs // P))
     n = P * W
@@ -251,8 +254,11 @@ def evaluate(
         (lambda: make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)) for _ in range(n - 1)
     ]
     venv = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.NEXT_STEP)
-    act_space = venv.single_action_space
-    obs_shape = tuple(venv.single_observation_space.shape)
+    act_space, obs_space = venv.single_action_space, venv.single_observation_space
+    if obs_space.shape is None:  # Dict, Tuple, Text, ...: no array to batch
+        venv.close()
+        raise ConfigError(f"evaluate supports array observations (Box, Discrete), got {obs_space}")
+    obs_shape = tuple(obs_space.shape)
     if isinstance(act_space, Box):
         act_shape, low, high = tuple(act_space.shape), act_space.low, act_space.high
     elif isinstance(act_space, Discrete):

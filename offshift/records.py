@@ -34,9 +34,10 @@ import math
 import os
 import platform
 import subprocess
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from offshift import __version__
 from offshift.atomic import write_json_atomic
@@ -197,7 +198,7 @@ class RunRecord:
         return _jsonable(dataclasses.asdict(self))
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "RunRecord":
+    def from_dict(cls, d: Mapping[str, Any]) -> RunRecord:
         d = dict(d)
         if d.get("schema") != SCHEMA_VERSION:
             raise RecordError(f"unsupported run record schema {d.get('schema')!r} (expected {SCHEMA_VERSION})")
@@ -237,7 +238,7 @@ class RunRecord:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "RunRecord":
+    def load(cls, path: str | os.PathLike[str]) -> RunRecord:
         path = Path(path)
         try:
             raw = json.loads(path.read_text())
@@ -380,7 +381,8 @@ def code_version() -> CodeVersion:
     dirty: bool | None = None
     try:
         top = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--show-toplevel"], capture_output=True, text=True, timeout=10, check=True
+            ["git", "-C", str(root), "rev-parse", "--show-toplevel"], capture_output=True, text=True, timeout=10,
+            check=True
         )
         if Path(top.stdout.strip()).resolve() != root:
             return CodeVersion(version=__version__, commit=None, dirty=None)
@@ -389,7 +391,8 @@ def code_version() -> CodeVersion:
         )
         commit = out.stdout.strip() or None
         status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=10, check=True
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
+            timeout=10, check=True
         )
         dirty = bool(status.stdout.strip())
     except (OSError, subprocess.SubprocessError):

@@ -21,7 +21,8 @@ in both modes.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -124,7 +125,8 @@ def relabel(
 
 def prior_relabels(meta: Any) -> list[Mapping[str, Any]]:
     """The relabel steps a dataset's provenance records, oldest first."""
-    return [step for step in getattr(meta, "provenance", ()) if isinstance(step, Mapping) and step.get("op") == "relabel"]
+    return [step for step in getattr(meta, "provenance", ())
+            if isinstance(step, Mapping) and step.get("op") == "relabel"]
 
 
 def describe_relabel(step: Mapping[str, Any]) -> str:

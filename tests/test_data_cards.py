@@ -163,6 +163,20 @@ def test_npz_actor_rejects_bad_files(tmp_path):
         NpzActor(tmp_path / "pickled.npz", space)
 
 
+@pytest.mark.parametrize("given, missing", [("obs_mean", "obs_std"), ("obs_std", "obs_mean")])
+def test_npz_actor_needs_both_normalisation_fields(tmp_path, given, missing):
+    # obs_mean alone failed at the first action (None.astype), obs_std alone was ignored
+    import gymnasium as gym
+
+    space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    np.savez(tmp_path / "half.npz", w0=np.zeros((3, 2)), b0=np.zeros(2), **{given: np.ones(3)})
+    with pytest.raises(ConfigError, match=f"field '{missing}' is missing"):
+        NpzActor(tmp_path / "half.npz", space)
+    np.savez(tmp_path / "both.npz", w0=np.eye(3, 2), b0=np.zeros(2), obs_mean=np.ones(3), obs_std=np.full(3, 2.0))
+    obs = np.array([3.0, 5.0, 0.0], np.float32)
+    assert np.allclose(NpzActor(tmp_path / "both.npz", space)(obs), np.tanh([1.0, 2.0]))
+
+
 @pytest.mark.parametrize(
     "fields, match",
     [

@@ -118,6 +118,26 @@ def test_act_fn_shape_is_checked():
         evaluate(lambda o: torch.zeros(o.shape[0], dtype=torch.long), "CartPole-v1", num_policies=1, episodes=1)
 
 
+class _DictObsEnv(gym.Env):
+    """Observations are a Dict: no array for evaluate to batch."""
+
+    observation_space = spaces.Dict({"x": spaces.Box(-1.0, 1.0, (2,), np.float32)})
+    action_space = spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return {"x": np.zeros(2, np.float32)}, {}
+
+    def step(self, action):
+        return {"x": np.zeros(2, np.float32)}, 0.0, True, False, {}
+
+
+def test_non_array_observations_are_a_config_error():
+    # was a TypeError (tuple(None) of the Dict space's shape), with the vector env left open
+    with pytest.raises(ConfigError, match="array observations"):
+        evaluate(lambda o: torch.zeros(1, 1, dtype=torch.long), _DictObsEnv, episodes=1)
+
+
 def test_unknown_env_is_a_config_error():
     with pytest.raises(ConfigError, match="NoSuchEnv"):
         evaluate(cartpole_policy, "NoSuchEnv-v0", episodes=1)

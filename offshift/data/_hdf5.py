@@ -17,7 +17,8 @@ import math
 import mmap
 import os
 import sys
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import h5py
 import numpy as np
@@ -146,14 +147,14 @@ class FastReader:
     def __init__(self, path: str | os.PathLike[str], file: h5py.File) -> None:
         self.path = os.fspath(path)
         self.file = file
-        self._fh = open(self.path, "rb")
+        self._fh = open(self.path, "rb")  # noqa: SIM115 (held by the reader, closed by close())
         size = os.fstat(self._fh.fileno()).st_size
         self._mm = mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ) if size else None
         self.buf = np.frombuffer(self._mm, dtype=np.uint8) if self._mm is not None else np.zeros(0, np.uint8)
         self.base = file.id.get_create_plist().get_userblock()
         self._types: list[tuple[h5py.h5t.TypeID, np.dtype]] = []
 
-    def __enter__(self) -> "FastReader":
+    def __enter__(self) -> FastReader:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -62,9 +62,10 @@ import dataclasses
 import math
 import os
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from offshift.errors import ConfigError
 
@@ -166,7 +167,8 @@ def _policy_info(raw: Any, where: str) -> PolicyInfo:
         raise ConfigError(f"{where} must be a table, got {raw!r}")
     unknown = sorted(set(raw) - _POLICY_INFO_FIELDS)
     if unknown:
-        raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)} (known: {', '.join(sorted(_POLICY_INFO_FIELDS))})")
+        raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)} (known: "
+                          f"{', '.join(sorted(_POLICY_INFO_FIELDS))})")
     for req in ("command", "steps", "seed", "mean_return"):
         if req not in raw:
             raise ConfigError(f"{where}: required field '{req}' is missing")
@@ -206,7 +208,8 @@ def _segment(raw: Any, where: str) -> Segment:
             raise ConfigError(f"{where} must be a table, got {raw!r}")
         unknown = sorted(set(raw) - _SEGMENT_FIELDS)
         if unknown:
-            raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)} (known: {', '.join(sorted(_SEGMENT_FIELDS))})")
+            raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)} (known: "
+                              f"{', '.join(sorted(_SEGMENT_FIELDS))})")
         for req in ("policy", "transitions"):
             if req not in raw:
                 raise ConfigError(f"{where}: required field '{req}' is missing")
@@ -306,13 +309,15 @@ class DatasetCard:
                 given = [n for n in single if getattr(self, n) != _DEFAULTS[n]]
                 if given or self.policy_info is not None:
                     names = ", ".join(given + (["policy_info"] if self.policy_info is not None else []))
-                    raise ConfigError(f"{where}: field(s) {names} belong inside each [[segments]] table of a mixture card")
+                    raise ConfigError(f"{where}: field(s) {names} belong inside each [[segments]] table "
+                                      "of a mixture card")
                 total = sum(s.transitions for s in segments)
                 if self.transitions is None:
                     object.__setattr__(self, "transitions", total)
                 elif self.transitions != total:
                     raise ConfigError(
-                        f"{where}: field 'transitions' ({self.transitions}) must equal the sum of the segments' ({total})"
+                        f"{where}: field 'transitions' ({self.transitions}) must equal the sum of the "
+                        f"segments' ({total})"
                     )
             elif self.transitions is None:
                 raise ConfigError(f"{where}: required field 'transitions' is missing")
@@ -320,7 +325,8 @@ class DatasetCard:
             v = getattr(self, name)
             if v is not None and not _is_number(v):
                 raise ConfigError(f"{where}: field '{name}' must be a finite number, got {v!r}")
-        if self.ref_min_score is not None and self.ref_max_score is not None and self.ref_max_score <= self.ref_min_score:
+        if (self.ref_min_score is not None and self.ref_max_score is not None
+                and self.ref_max_score <= self.ref_min_score):
             raise ConfigError(f"{where}: field 'ref_max_score' must exceed 'ref_min_score'")
         if self.checksum is not None and not (isinstance(self.checksum, str) and self.checksum.startswith("sha256:")):
             raise ConfigError(f"{where}: field 'checksum' must look like sha256:<hex>, got {self.checksum!r}")
@@ -343,14 +349,17 @@ class DatasetCard:
             if not isinstance(v, str) or not v.strip():
                 raise ConfigError(f"{where}: field '{name}' is required for a source = \"replay\" card")
         if not self.run_checkpoint.endswith(".pt"):  # type: ignore[union-attr]
-            raise ConfigError(f"{where}: field 'run_checkpoint' must name a checkpoint .pt file, got {self.run_checkpoint!r}")
+            raise ConfigError(f"{where}: field 'run_checkpoint' must name a checkpoint .pt file, got "
+                              f"{self.run_checkpoint!r}")
         if self.replay_select not in REPLAY_SELECT:
-            raise ConfigError(f"{where}: field 'replay_select' must be one of {', '.join(REPLAY_SELECT)}, got {self.replay_select!r}")
+            raise ConfigError(f"{where}: field 'replay_select' must be one of {', '.join(REPLAY_SELECT)}, got "
+                              f"{self.replay_select!r}")
         if self.replay_select != "first" and self.transitions is None:
             raise ConfigError(f"{where}: field 'replay_select' = {self.replay_select!r} needs 'transitions'")
         for name in ("observation_dtype", "reward_dtype"):
             if getattr(self, name) != "float32":
-                raise ConfigError(f"{where}: field '{name}' must be float32 for a replay card (the buffer stores float32)")
+                raise ConfigError(f"{where}: field '{name}' must be float32 for a replay card (the "
+                                  "buffer stores float32)")
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -395,7 +404,8 @@ class DatasetCard:
         lines: list[str] = []
         if self.source == "replay":
             lines.append(f"replay buffer of {self.run_checkpoint}"
-                         + (f" ({self.replay_select} {self.transitions} transitions)" if self.transitions else " (all)"))
+                         + (f" ({self.replay_select} {self.transitions} transitions)" if self.transitions
+                            else " (all)"))
             lines.append(f"  produced by: {self.train_command}")
             if self.policy_info is not None:
                 lines += _info_lines(self.policy_info, "  ")
@@ -459,7 +469,8 @@ def load_card(path: str | os.PathLike[str]) -> DatasetCard:
             raise ConfigError(f"{path}: field 'segments' must be one or more [[segments]] tables")
         given = [n for n in ("policy", "action_noise", "random_action_prob", "policy_info") if n in raw]
         if given:
-            raise ConfigError(f"{path}: field(s) {', '.join(given)} belong inside each [[segments]] table of a mixture card")
+            raise ConfigError(f"{path}: field(s) {', '.join(given)} belong inside each [[segments]] table "
+                              "of a mixture card")
         raw["segments"] = tuple(raw["segments"])
     return DatasetCard(name=path.stem, path=path, **raw)
 
@@ -485,7 +496,8 @@ def get_card(name: str, folder: str | os.PathLike[str] | None = None) -> Dataset
     card = find_card(name, folder)
     if card is None:
         names = ", ".join(c.name for c in list_cards(folder)) or "none"
-        raise ConfigError(f"no dataset card named '{name}' in {Path(folder) if folder else datasets_dir()} (cards: {names})")
+        raise ConfigError(f"no dataset card named '{name}' in {Path(folder) if folder else datasets_dir()} "
+                          f"(cards: {names})")
     return card
 
 

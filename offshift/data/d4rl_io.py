@@ -67,7 +67,8 @@ def load_d4rl(path: str | os.PathLike[str], *, allow_nonfinite: bool = False) ->
             for key in REQUIRED_KEYS:
                 if key not in f or not isinstance(f[key], h5py.Dataset):
                     raise DatasetError(f"{where}: required dataset '{key}' is missing")
-            arrays = {key: dataset_to_array(f[key]) for key in CORE_KEYS if key in f and isinstance(f[key], h5py.Dataset)}
+            arrays = {key: dataset_to_array(f[key]) for key in CORE_KEYS
+                      if key in f and isinstance(f[key], h5py.Dataset)}
             extras: dict[str, np.ndarray] = {}
             attrs: dict[str, dict[str, Any]] = {}
             root_attrs = read_attrs(f)
@@ -119,7 +120,8 @@ def load_d4rl(path: str | os.PathLike[str], *, allow_nonfinite: bool = False) ->
         next_obs = arrays["next_observations"]
         if next_obs.shape != obs.shape:
             raise DatasetError(
-                f"{where}: dataset 'next_observations' has shape {next_obs.shape}, expected {obs.shape} (as 'observations')"
+                f"{where}: dataset 'next_observations' has shape {next_obs.shape}, expected {obs.shape} "
+                "(as 'observations')"
             )
         if starts is None:
             starts = _episode_starts(obs, next_obs, terms, truncs)
@@ -239,36 +241,35 @@ def save_d4rl(
     meta_json = data.meta.replace(attrs=meta_attrs).to_json()
     big = {"compression": compression, "shuffle": True} if compression else {}
     try:
-        with atomic_path(path, overwrite=force) as tmp:
-            with h5py.File(tmp, "w") as f:
-                rewards = data.rewards[:, None] if d4rl.get("rewards_shape") == "column" else data.rewards
-                core = {
-                    "observations": data.observations,
-                    "actions": data.actions,
-                    "rewards": rewards,
-                    "terminals": _restore(data.terminations, d4rl.get("terminals_dtype")),
-                    "timeouts": _restore(data.truncations, d4rl.get("timeouts_dtype")),
-                    "next_observations": data.next_observations,
-                }
-                if d4rl.get("timeouts") == "absent" and not data.truncations.any():
-                    del core["timeouts"]
-                for key, arr in core.items():
-                    f.create_dataset(key, data=arr, **(big if arr.nbytes > 1 << 16 else {}))
-                for key, arr in data.extras.items():
-                    *parents, leaf = key.split("/")
-                    node = f
-                    for p in parents:
-                        node = node.require_group(p)
-                    arr = np.asarray(arr)
-                    write_array(node, leaf, arr, **(big if arr.dtype != object and arr.nbytes > 1 << 16 else {}))
-                if not np.array_equal(_recovered_starts(data), data.episode_starts):
-                    f.create_dataset(STARTS_KEY, data=data.episode_starts)
-                meta_group = f.require_group("metadata")
-                meta_group.create_dataset("offshift", data=meta_json, dtype=h5py.string_dtype("utf-8"))
-                for p, a in hdf5_attrs.items():
-                    obj = f if p == "/" else f.get(p)
-                    if obj is not None:
-                        write_attrs(obj, a)
+        with atomic_path(path, overwrite=force) as tmp, h5py.File(tmp, "w") as f:
+            rewards = data.rewards[:, None] if d4rl.get("rewards_shape") == "column" else data.rewards
+            core = {
+                "observations": data.observations,
+                "actions": data.actions,
+                "rewards": rewards,
+                "terminals": _restore(data.terminations, d4rl.get("terminals_dtype")),
+                "timeouts": _restore(data.truncations, d4rl.get("timeouts_dtype")),
+                "next_observations": data.next_observations,
+            }
+            if d4rl.get("timeouts") == "absent" and not data.truncations.any():
+                del core["timeouts"]
+            for key, arr in core.items():
+                f.create_dataset(key, data=arr, **(big if arr.nbytes > 1 << 16 else {}))
+            for key, arr in data.extras.items():
+                *parents, leaf = key.split("/")
+                node = f
+                for p in parents:
+                    node = node.require_group(p)
+                arr = np.asarray(arr)
+                write_array(node, leaf, arr, **(big if arr.dtype != object and arr.nbytes > 1 << 16 else {}))
+            if not np.array_equal(_recovered_starts(data), data.episode_starts):
+                f.create_dataset(STARTS_KEY, data=data.episode_starts)
+            meta_group = f.require_group("metadata")
+            meta_group.create_dataset("offshift", data=meta_json, dtype=h5py.string_dtype("utf-8"))
+            for p, a in hdf5_attrs.items():
+                obj = f if p == "/" else f.get(p)
+                if obj is not None:
+                    write_attrs(obj, a)
     except FileExistsError:
         raise DatasetError(f"{path}: file already exists (pass --force to replace it)") from None
     except OSError as exc:

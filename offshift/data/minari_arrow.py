@@ -11,14 +11,21 @@ Reading and writing live together because each is the other's inverse.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from offshift.data._hdf5 import plain_value
 from offshift.data.minari_layout import (
-    CORE_EP_KEYS, METADATA_FILE, Episodes, episode_meta, episode_observations, split_extras, unflatten,
+    CORE_EP_KEYS,
+    METADATA_FILE,
+    Episodes,
+    episode_meta,
+    episode_observations,
+    split_extras,
+    unflatten,
 )
 from offshift.data.transitions import Transitions
 from offshift.errors import DatasetError
@@ -47,7 +54,8 @@ def read_episodes(data_path: Path, total: int, fmt: str, obs_space: Any, act_spa
                 ipc.open_file(pa.memory_map(str(p))).read_all() if ext == "arrow" else pq.read_table(p) for p in files
             ]
         except (OSError, pa.ArrowInvalid) as exc:
-            raise DatasetError(f"{files[0]}: cannot read {ext} data, the file may be truncated or damaged ({exc})") from None
+            raise DatasetError(f"{files[0]}: cannot read {ext} data, the file may be truncated "
+                               f"or damaged ({exc})") from None
         tables.append(parts[0] if len(parts) == 1 else pa.concat_tables(parts))
         meta_file = folder / METADATA_FILE
         try:

@@ -39,9 +39,10 @@ import os
 import time
 import warnings
 import zlib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -99,9 +100,9 @@ def _content_crc(obs_rows: np.ndarray, lengths: np.ndarray, columns: Mapping[str
     def add(crc: int, arr: Any) -> int:
         a = np.ascontiguousarray(arr)
         if a.dtype.kind in "biufc":
-            return zlib.crc32(a.reshape(-1).view(np.uint8), zlib.crc32(f"{a.dtype.str}{a.shape}".encode(), crc))
-        return zlib.crc32(repr([x.decode() if isinstance(x, bytes) else str(x) for x in a.reshape(-1).tolist()]).encode(),
-                          crc)
+            return zlib.crc32(a.reshape(-1).view(np.uint8).data, zlib.crc32(f"{a.dtype.str}{a.shape}".encode(), crc))
+        text = repr([x.decode() if isinstance(x, bytes) else str(x) for x in a.reshape(-1).tolist()])
+        return zlib.crc32(text.encode(), crc)
 
     crc = add(0, obs_rows)
     crc = add(crc, np.asarray(lengths, np.int64))
@@ -131,7 +132,7 @@ def _read_flat(path: Path, total: int, accept: Callable[[Any], bool]) -> Loaded 
                 return None
             n = int(lengths.sum())
             cols = {k: f[k][()] for k in _FLAT_COLUMNS}
-            meta_text = dataset_to_array(f["episode_metadata"])[()]
+            meta_text: Any = dataset_to_array(f["episode_metadata"])[()]  # a str or bytes scalar
             metadata = json.loads(meta_text)
             infos: dict[str, tuple[np.ndarray, np.ndarray]] = {}
             if "infos" in f:
@@ -263,7 +264,7 @@ class UserCache:
     identity: str | None = None
 
     @classmethod
-    def open(cls, data_path: Path) -> "UserCache | None":
+    def open(cls, data_path: Path) -> UserCache | None:
         """Call before reading anything of the dataset: a change made while it is read then shows on
         the next load. None when the cache is off or the dataset's files cannot be listed."""
         dest = cache_file(data_path)

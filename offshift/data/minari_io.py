@@ -22,7 +22,13 @@ from __future__ import annotations
 
 from offshift.data.minari_cache import CACHE_ENV, cache_dir, cache_file
 from offshift.data.minari_layout import (
-    DATA_FORMATS, FLAT_FILE, check_dataset_id, data_path_of, episode_observations, flatten_episodes, is_dataset_id,
+    DATA_FORMATS,
+    FLAT_FILE,
+    check_dataset_id,
+    data_path_of,
+    episode_observations,
+    flatten_episodes,
+    is_dataset_id,
     minari_root,
 )
 from offshift.data.minari_read import load_minari, load_minari_folder

@@ -29,9 +29,10 @@ Minari's private names (the id rule, the root, the image-space test) are reached
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -79,7 +80,8 @@ def minari_root() -> Path:
         return compat.datasets_root()  # created if it is missing
     except OSError as exc:
         where = os.environ.get("MINARI_DATASETS_PATH") or "~/.minari/datasets"
-        raise DatasetError(f"{where}: cannot use it as the Minari root ({exc.strerror or exc}); check MINARI_DATASETS_PATH") from None
+        raise DatasetError(f"{where}: cannot use it as the Minari root ({exc.strerror or exc}); check "
+                           "MINARI_DATASETS_PATH") from None
 
 
 def check_dataset_id(dataset_id: str) -> tuple[str | None, str, int]:
@@ -143,7 +145,8 @@ def loaded(eps: Episodes, where: str) -> Loaded:
     """Per-episode arrays -> flat arrays, infos concatenated over episodes (all copies)."""
     arrays, obs_rows = _flatten(eps, where)
     infos = {
-        path: (np.concatenate(parts) if len(parts) > 1 else np.array(parts[0]), np.array([len(p) for p in parts], np.int64))
+        path: (np.concatenate(parts) if len(parts) > 1 else np.array(parts[0]),
+               np.array([len(p) for p in parts], np.int64))
         for path, parts in eps.infos.items()
     }
     return Loaded(arrays=arrays, metadata=eps.metadata, infos=infos, obs_rows=obs_rows)

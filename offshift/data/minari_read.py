@@ -22,8 +22,9 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -32,8 +33,20 @@ from offshift.data import minari_arrow
 from offshift.data._hdf5 import FastReader, dataset_to_array, encode_value, iter_datasets
 from offshift.data.minari_cache import UserCache, read_flat_index
 from offshift.data.minari_layout import (
-    CORE_EP_KEYS, EXTRAS_FILE, HDF5_FILE, INFO_PREFIX, MANAGED_KEYS, METADATA_FILE, Episodes, Loaded,
-    check_dataset_id, data_path_of, flatten_dict, loaded, minari_root, unflatten,
+    CORE_EP_KEYS,
+    EXTRAS_FILE,
+    HDF5_FILE,
+    INFO_PREFIX,
+    MANAGED_KEYS,
+    METADATA_FILE,
+    Episodes,
+    Loaded,
+    check_dataset_id,
+    data_path_of,
+    flatten_dict,
+    loaded,
+    minari_root,
+    unflatten,
 )
 from offshift.data.transitions import DatasetMeta, Transitions
 from offshift.errors import DatasetError
@@ -88,7 +101,8 @@ def _download(dataset_id: str, base: Path) -> None:
             "that holds it"
         ) from None
     if data_path_of(base / dataset_id) is None:
-        raise DatasetError(f"Minari dataset '{dataset_id}': the download finished but {base / dataset_id} holds no data")
+        raise DatasetError(f"Minari dataset '{dataset_id}': the download finished but "
+                           f"{base / dataset_id} holds no data")
 
 
 def load_minari_folder(
@@ -148,12 +162,15 @@ def load_minari_folder(
     lengths = np.diff(np.append(arrays["episode_starts"], len(arrays["rewards"])))
     for path, (values, rows) in got.infos.items():
         extras[INFO_PREFIX + path] = values
-        info_rows[path] = "obs" if np.array_equal(rows, lengths + 1) else "act" if np.array_equal(rows, lengths) else rows.tolist()
+        info_rows[path] = ("obs" if np.array_equal(rows, lengths + 1) else "act" if np.array_equal(rows, lengths)
+                           else rows.tolist())
     side = data_path / EXTRAS_FILE
     if side.is_file():
         extras.update(_read_side_extras(side))
 
-    blob = raw.get("offshift") if isinstance(raw.get("offshift"), dict) else {}
+    blob = raw.get("offshift")
+    if not isinstance(blob, dict):
+        blob = {}
     attrs = dict(blob.get("attrs", {}))
     passthrough = {k: v for k, v in raw.items() if k not in MANAGED_KEYS}
     if passthrough:
@@ -172,7 +189,8 @@ def load_minari_folder(
         action_space=raw.get("action_space"),
         ref_min_score=None if ref_min is None else float(ref_min),
         ref_max_score=None if ref_max is None else float(ref_max),
-        ref_source=blob.get("ref_source") or ("Minari metadata" if ref_min is not None or ref_max is not None else None),
+        ref_source=(blob.get("ref_source")
+                    or ("Minari metadata" if ref_min is not None or ref_max is not None else None)),
         source=str(folder),
         provenance=tuple(blob.get("provenance", ())),
         attrs=attrs,

@@ -14,8 +14,9 @@ from __future__ import annotations
 import errno
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -25,8 +26,19 @@ from offshift.data import minari_arrow
 from offshift.data._hdf5 import FastWriter, write_array
 from offshift.data.minari_cache import write_flat_index
 from offshift.data.minari_layout import (
-    DATA_FORMATS, EXTRAS_FILE, HDF5_FILE, METADATA_FILE, NAMESPACE_FILE, NATIVE_ATTRS, check_dataset_id,
-    episode_meta, episode_observations, flatten_dict, json_default, minari_root, split_extras,
+    DATA_FORMATS,
+    EXTRAS_FILE,
+    HDF5_FILE,
+    METADATA_FILE,
+    NAMESPACE_FILE,
+    NATIVE_ATTRS,
+    check_dataset_id,
+    episode_meta,
+    episode_observations,
+    flatten_dict,
+    json_default,
+    minari_root,
+    split_extras,
 )
 from offshift.data.minari_read import load_minari_folder
 from offshift.data.transitions import Transitions
@@ -80,7 +92,8 @@ def save_minari(
                 if back.checksum() != data.checksum():
                     raise DatasetError(f"{dest}: verification failed, the written dataset reads back differently")
     except FileExistsError:
-        raise DatasetError(f"{dest}: Minari dataset '{dataset_id}' already exists (pass --force to replace it)") from None
+        raise DatasetError(f"{dest}: Minari dataset '{dataset_id}' already exists (pass "
+                           "--force to replace it)") from None
     except OSError as exc:
         _remove_empty(created)
         raise DatasetError(f"{dest}: cannot write the dataset ({_os_reason(exc)})") from None
@@ -185,8 +198,8 @@ def _spaces_json(data: Transitions) -> tuple[str, str]:
             env.close()
             if obs is None and isinstance(env_obs, gym.spaces.Box) and env_obs.shape == data.observations.shape[1:]:
                 obs = serialize_space(
-                    gym.spaces.Box(env_obs.low.astype(data.observations.dtype), env_obs.high.astype(data.observations.dtype),
-                                   dtype=data.observations.dtype)
+                    gym.spaces.Box(env_obs.low.astype(data.observations.dtype),
+                                   env_obs.high.astype(data.observations.dtype), dtype=data.observations.dtype)
                 )
             if act is None and env_act.shape == data.actions.shape[1:]:
                 act = serialize_space(env_act)
@@ -254,7 +267,8 @@ def _folder_size_mb(folder: Path) -> float:
     return float(np.round(total / 1e6, 1))
 
 
-def _write_metadata(data: Transitions, dataset_id: str, data_dir: Path, data_format: str, obs_json: str, act_json: str) -> None:
+def _write_metadata(data: Transitions, dataset_id: str, data_dir: Path, data_format: str, obs_json: str,
+                    act_json: str) -> None:
     import minari
 
     m = data.meta

@@ -18,8 +18,9 @@ export-policy`` (:func:`offshift.policies.export_actor`) writes one from a TD3 c
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -38,16 +39,18 @@ class NpzActor:
                 arrays = {k: z[k] for k in z.files}
         except (OSError, ValueError) as exc:
             raise ConfigError(f"{self.path}: cannot read policy file ({exc})") from None
-        layers = []
+        layers: list[tuple[np.ndarray, np.ndarray]] = []
         i = 0
         while f"w{i}" in arrays:
             if f"b{i}" not in arrays:
                 raise ConfigError(f"{self.path}: field 'b{i}' is missing (every w{i} needs a bias)")
             w, b = arrays[f"w{i}"].astype(np.float32), arrays[f"b{i}"].astype(np.float32)
             if w.ndim != 2 or b.shape != (w.shape[1],):
-                raise ConfigError(f"{self.path}: field 'w{i}'/'b{i}' must be [in, out] and [out], got {w.shape} {b.shape}")
+                raise ConfigError(f"{self.path}: field 'w{i}'/'b{i}' must be [in, out] and [out], got "
+                                  f"{w.shape} {b.shape}")
             if layers and layers[-1][0].shape[1] != w.shape[0]:
-                raise ConfigError(f"{self.path}: field 'w{i}' takes {w.shape[0]} inputs, previous layer gives {layers[-1][0].shape[1]}")
+                raise ConfigError(f"{self.path}: field 'w{i}' takes {w.shape[0]} inputs, previous layer gives "
+                                  f"{layers[-1][0].shape[1]}")
             layers.append((w, b))
             i += 1
         if not layers:
@@ -57,8 +60,10 @@ class NpzActor:
         if act not in ("relu", "tanh"):
             raise ConfigError(f"{self.path}: field 'activation' must be relu or tanh, got {act!r}")
         self.activation = act
-        self.obs_mean = arrays.get("obs_mean")
-        self.obs_std = arrays.get("obs_std")
+        if ("obs_mean" in arrays) != ("obs_std" in arrays):
+            given, missing = ("obs_mean", "obs_std") if "obs_mean" in arrays else ("obs_std", "obs_mean")
+            raise ConfigError(f"{self.path}: field '{missing}' is missing ({given} normalises with both)")
+        self.obs_norm = (arrays["obs_mean"], arrays["obs_std"]) if "obs_mean" in arrays else None
         self.discrete = isinstance(action_space, spaces.Discrete)
         out = layers[-1][0].shape[1]
         if self.discrete:
@@ -67,7 +72,8 @@ class NpzActor:
             self.start = int(action_space.start)
         else:
             if (out,) != action_space.shape:
-                raise ConfigError(f"{self.path}: last layer has {out} outputs, the action space is {action_space.shape}")
+                raise ConfigError(f"{self.path}: last layer has {out} outputs, the action space is "
+                                  f"{action_space.shape}")
             low, high = action_space.low.astype(np.float64), action_space.high.astype(np.float64)
             self.scale = arrays.get("action_scale", ((high - low) / 2).astype(np.float32)).astype(np.float32)
             self.bias = arrays.get("action_bias", ((high + low) / 2).astype(np.float32)).astype(np.float32)
@@ -75,8 +81,9 @@ class NpzActor:
 
     def __call__(self, obs: np.ndarray) -> Any:
         x = np.asarray(obs, dtype=np.float32).reshape(-1)
-        if self.obs_mean is not None:
-            x = (x - self.obs_mean.astype(np.float32)) / self.obs_std.astype(np.float32)
+        if self.obs_norm is not None:
+            mean, std = self.obs_norm
+            x = (x - mean.astype(np.float32)) / std.astype(np.float32)
         for i, (w, b) in enumerate(self.layers):
             x = x @ w + b
             if i < len(self.layers) - 1:
@@ -97,11 +104,13 @@ def save_actor_npz(
     obs_std: np.ndarray | None = None,
 ) -> None:
     """Write an actor in the ``.npz`` format (weights ``[in, out]``, float32)."""
-    arrays: dict[str, np.ndarray] = {"activation": np.array(activation)}
+    # Any, not np.ndarray: mypy checks savez(**arrays) against savez's allow_pickle too
+    arrays: dict[str, Any] = {"activation": np.array(activation)}
     for i, (w, b) in enumerate(layers):
         arrays[f"w{i}"] = np.asarray(w, dtype=np.float32)
         arrays[f"b{i}"] = np.asarray(b, dtype=np.float32).reshape(-1)
-    for name, v in (("action_scale", action_scale), ("action_bias", action_bias), ("obs_mean", obs_mean), ("obs_std", obs_std)):
+    for name, v in (("action_scale", action_scale), ("action_bias", action_bias), ("obs_mean", obs_mean),
+                    ("obs_std", obs_std)):
         if v is not None:
             arrays[name] = np.asarray(v, dtype=np.float32)
     with open(path, "wb") as fh:

@@ -19,8 +19,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -63,14 +64,14 @@ class DatasetMeta:
     attrs: Mapping[str, Any] = field(default_factory=dict)
     """Other JSON-able metadata the source carried (author, description, ...)."""
 
-    def replace(self, **changes: Any) -> "DatasetMeta":
+    def replace(self, **changes: Any) -> DatasetMeta:
         return dataclasses.replace(self, **changes)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True, default=_json_default)
 
     @classmethod
-    def from_json(cls, text: str) -> "DatasetMeta":
+    def from_json(cls, text: str) -> DatasetMeta:
         raw = json.loads(text)
         raw["provenance"] = tuple(raw.get("provenance", ()))
         return cls(**{f.name: raw[f.name] for f in dataclasses.fields(cls) if f.name in raw})
@@ -113,7 +114,7 @@ class Transitions:
 
     # -- construction -------------------------------------------------------------------
     @classmethod
-    def validated(cls, *, where: str = "<memory>", allow_nonfinite: bool = False, **kw: Any) -> "Transitions":
+    def validated(cls, *, where: str = "<memory>", allow_nonfinite: bool = False, **kw: Any) -> Transitions:
         """Build and check the contract; raise :class:`DatasetError` naming ``where`` and the field."""
         t = cls(**kw)
         t.validate(where=where, allow_nonfinite=allow_nonfinite)
@@ -198,7 +199,7 @@ class Transitions:
             np.cumsum(ids, out=ids)
         return ids
 
-    def replace(self, **changes: Any) -> "Transitions":
+    def replace(self, **changes: Any) -> Transitions:
         return dataclasses.replace(self, **changes)
 
     # -- identity -----------------------------------------------------------------------
@@ -217,7 +218,7 @@ class Transitions:
             h.update(str(arr.dtype.str).encode())
             h.update(str(arr.shape).encode())
             # the array's own buffer (no copy); same bytes as arr.tobytes()
-            h.update(arr.reshape(-1).view(np.uint8) if arr.dtype != object else repr(arr.tolist()).encode())
+            h.update(arr.reshape(-1).view(np.uint8).data if arr.dtype != object else repr(arr.tolist()).encode())
         return "sha256:" + h.hexdigest()
 
     def summary(self) -> dict[str, Any]:
