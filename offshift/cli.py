@@ -11,7 +11,7 @@ import argparse
 import importlib
 import shlex
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from offshift import __version__
 from offshift.errors import OffshiftError

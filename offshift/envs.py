@@ -35,7 +35,7 @@ tasks.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -56,12 +56,17 @@ def is_minigrid(env_id: str) -> bool:
     return env_id.startswith(MINIGRID_PREFIXES)
 
 
+def _image_space(env: gym.Env) -> gym.spaces.Box:
+    """The ``image`` entry of a MiniGrid env's dict observation space."""
+    return cast(gym.spaces.Box, cast(gym.spaces.Dict, env.observation_space)["image"])
+
+
 class MiniGridMLPObservation(gym.ObservationWrapper):
     """MiniGrid dict observation -> float32 ``[7*7*3 + 4]`` (see the module docstring)."""
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        image_space = env.observation_space["image"]
+        image_space = _image_space(env)
         self._view_shape = tuple(image_space.shape)  # (view, view, 3)
         dim = int(np.prod(self._view_shape)) + 4
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)
@@ -78,7 +83,7 @@ class MiniGridRawObservation(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        image_space = env.observation_space["image"]
+        image_space = _image_space(env)
         dim = int(np.prod(image_space.shape))
         self.observation_space = gym.spaces.Box(0.0, 255.0, shape=(dim,), dtype=np.float32)
 
@@ -97,9 +102,11 @@ def _import_minigrid(env_id: str) -> None:
     _register_small_four_rooms()
 
 
-def _small_four_rooms(size: int, **kwargs: Any) -> gym.Env:
-    """Entry point for the reduced four-room mazes (minigrid imported only here)."""
-    return _small_four_rooms_class()(size=size, **kwargs)
+def _small_four_rooms(**kwargs: Any) -> gym.Env:
+    """Entry point for the reduced four-room mazes (minigrid imported only here); gymnasium passes
+    the registered ``size`` as a keyword."""
+    env: gym.Env = _small_four_rooms_class()(**kwargs)
+    return env
 
 
 _SMALL_FOUR_ROOMS_CLASS: type | None = None

@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -107,7 +108,8 @@ def check_dataset_env(data: Any, env: Any, *, algo: str, where: str, atol: float
             f"{algo} needs continuous (Box) actions"
         )
     if isinstance(env.action_space, gs.Discrete) or not isinstance(env.action_space, gs.Box):
-        raise ConfigError(f"{where}: env {env.spec.id if env.spec else env} has action space {env.action_space}; {algo} needs a Box")
+        name = env.spec.id if env.spec else env
+        raise ConfigError(f"{where}: env {name} has action space {env.action_space}; {algo} needs a Box")
     env_obs, env_act = tuple(env.observation_space.shape), tuple(env.action_space.shape)
     if tuple(data.observations.shape[1:]) != env_obs:
         raise ConfigError(
@@ -162,7 +164,9 @@ def train_offline(
     if len(data) == 0:
         raise DatasetError(f"{where}: dataset has no transitions; nothing to train on")
     if len(set(run.shifts)) != len(run.shifts):
-        raise ConfigError(f"shifts {list(run.shifts)} name one shift twice; each shift trains once (one run key per shift)")
+        raise ConfigError(
+            f"shifts {list(run.shifts)} name one shift twice; each shift trains once (one run key per shift)"
+        )
     env_id = run.env_id or data.meta.env_id
     if not env_id:
         raise ConfigError(f"{where}: dataset names no environment; pass --env")
@@ -179,8 +183,8 @@ def train_offline(
     M = len(run.shifts)
     trainer_cfg = run.trainer
     obs_shape, act_shape = tuple(data.observations.shape[1:]), tuple(data.actions.shape[1:])
-    check_memory(memory_estimate(len(data), obs_shape, act_shape, num_rewards=M), f"{where}: the buffer ({len(data):,} rows)",
-                 device=device)
+    check_memory(memory_estimate(len(data), obs_shape, act_shape, num_rewards=M),
+                 f"{where}: the buffer ({len(data):,} rows)", device=device)
     check_memory(batch_memory_estimate(batch_size, obs_shape, act_shape, members=M),
                  f"batch_size {batch_size:,}", device=device)
     if run.shift_via == "relabel":
@@ -192,9 +196,12 @@ def train_offline(
     buffer = Buffer.from_transitions(
         data, rewards, device=device, seed=derive_seed(trainer_cfg.seed, BUFFER_SEED_STREAM)
     )
-    agent = spec.load().make(algo_config, spaces, members=M, seed=trainer_cfg.seed, device=device, init_offsets=init_offsets)
+    agent = spec.load().make(algo_config, spaces, members=M, seed=trainer_cfg.seed, device=device,
+                             init_offsets=init_offsets)
     if agent.num_policies != M or agent.members != M:
-        raise ConfigError(f"{run.algo}: agent has {agent.members} members / {agent.num_policies} policies, expected {M}")
+        raise ConfigError(
+            f"{run.algo}: agent has {agent.members} members / {agent.num_policies} policies, expected {M}"
+        )
 
     checksum = data.checksum()
     algo_dict = dataclasses.asdict(algo_config)
@@ -248,7 +255,8 @@ def train_offline(
         )
         for m, b in enumerate(run.shifts)
     ]
-    eval_spec = EvalSpec(env=env_id, max_episode_steps=run.max_episode_steps, references=reference_scores(env_id, data.meta))
+    eval_spec = EvalSpec(env=env_id, max_episode_steps=run.max_episode_steps,
+                         references=reference_scores(env_id, data.meta))
     trainer = Trainer(
         agent,
         buffer,

@@ -38,8 +38,9 @@ import dataclasses
 import functools
 import math
 import os
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -92,7 +93,9 @@ class Collector:
         check_shift_args(0.0, scale, terminal_mode, gamma)
         self.env_id = env_id
         self.minigrid_obs = minigrid_obs
-        self.env = env if env is not None else make_env(env_id, env_kwargs=dict(env_kwargs or {}), minigrid_obs=minigrid_obs)
+        if env is None:
+            env = make_env(env_id, env_kwargs=dict(env_kwargs or {}), minigrid_obs=minigrid_obs)
+        self.env = env
         self.timeouts_as_terminals = bool(timeouts_as_terminals)
         self.spaces: Spaces = env_spaces(self.env)
         self.seed = int(seed)
@@ -111,11 +114,13 @@ class Collector:
         """Reset seed of episode ``episode``: a pure function of (run seed, episode index)."""
         return int(np.random.SeedSequence([self.seed, _RESET_STREAM, int(episode)]).generate_state(1)[0])
 
-    def make_buffer(self, agent: OnlineAgent, capacity: int, *, device: str | torch.device = "cpu", seed: int | None = None) -> Buffer:
+    def make_buffer(self, agent: OnlineAgent, capacity: int, *, device: str | torch.device = "cpu",
+                    seed: int | None = None) -> Buffer:
         """A buffer shaped for this env and ``agent`` (reward columns, masks, action dtype)."""
         act_shape: tuple[int, ...] = () if self.spaces.discrete else (self.spaces.action_dim,)
         check_memory(
-            memory_estimate(capacity, self.spaces.obs_shape, act_shape, num_rewards=agent.members, num_masks=agent.num_masks),
+            memory_estimate(capacity, self.spaces.obs_shape, act_shape, num_rewards=agent.members,
+                            num_masks=agent.num_masks),
             f"the replay buffer ({capacity:,} rows of '{self.env_id}')", device=device,
         )
         return Buffer(
@@ -246,7 +251,9 @@ class Collector:
             obs, reward, terminated, truncated, _ = self.env.step(self._env_action(a))
             ret += float(reward)
             if terminated or truncated:
-                raise CheckpointError(f"collector checkpoint: replaying the unfinished episode of '{self.env_id}' ended it early")
+                raise CheckpointError(
+                    f"collector checkpoint: replaying the unfinished episode of '{self.env_id}' ended it early"
+                )
         obs = np.asarray(obs, dtype=np.float32)
         saved = state["observation"].numpy()
         if not np.array_equal(obs, saved) or ret != float(state["episode_return"]):
@@ -455,7 +462,9 @@ def train_online(
         },
     )
     encoding = setup.collector.minigrid_obs
-    eval_env: Any = run.env_id if encoding == "scaled" else functools.partial(make_env, run.env_id, minigrid_obs=encoding)
+    eval_env: Any = (
+        run.env_id if encoding == "scaled" else functools.partial(make_env, run.env_id, minigrid_obs=encoding)
+    )
     trainer = Trainer(
         setup.agent,
         setup.buffer,

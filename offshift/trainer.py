@@ -39,9 +39,10 @@ import re
 import signal
 import threading
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import InitVar, dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 import torch
@@ -99,7 +100,8 @@ class TrainerConfig:
     runners pass to :class:`Trainer` (and record in ``trainer_config``)."""
 
     def __post_init__(self, batch_size: int | None) -> None:
-        if batch_size is not None and (not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1):
+        if batch_size is not None and (not isinstance(batch_size, int) or isinstance(batch_size, bool)
+                                       or batch_size < 1):
             raise ConfigError(f"trainer batch_size must be an integer >= 1, got {batch_size!r}")
         object.__setattr__(self, "_batch_size", batch_size)
         positive = ("steps", "eval_episodes", "log_every", "keep_checkpoints", "max_eval_envs")
@@ -129,7 +131,7 @@ class TrainerConfig:
     @property
     def hand_batch_size(self) -> int | None:
         """The ``batch_size`` given to a hand-driven TrainerConfig (None: the runner's)."""
-        return self._batch_size  # type: ignore[attr-defined, no-any-return]
+        return self._batch_size  # type: ignore[attr-defined]
 
 
 def resolve_device(name: str) -> torch.device:
@@ -148,7 +150,8 @@ def resolve_device(name: str) -> torch.device:
 
 def derive_seed(seed: int, stream: int) -> int:
     """An independent 63-bit seed for one use (``stream``) of the run seed."""
-    return int(np.random.SeedSequence([int(seed), int(stream)]).generate_state(2, dtype=np.uint32).view(np.uint64)[0] >> 1)
+    state = np.random.SeedSequence([int(seed), int(stream)]).generate_state(2, dtype=np.uint32)
+    return int(state.view(np.uint64)[0] >> 1)
 
 
 BUFFER_SEED_STREAM = 1
@@ -178,8 +181,12 @@ class EpisodeStats:
     """Policy that acted (None: the process's only behaviour policy)."""
 
 
+AgentT_contra = TypeVar("AgentT_contra", bound=Agent, contravariant=True)
+"""The agents a collector can drive (online.Collector: an OnlineAgent)."""
+
+
 @runtime_checkable
-class Collector(Protocol):
+class Collector(Protocol[AgentT_contra]):
     """Steps environments with the agent and appends transitions to the buffer (online training).
 
     ``collect`` runs ``steps`` environment steps (per env) with ``agent.act(obs,
@@ -190,7 +197,7 @@ class Collector(Protocol):
     state, the current episode's partial return, generators.
     """
 
-    def collect(self, agent: Agent, buffer: Buffer, steps: int) -> list[EpisodeStats]: ...
+    def collect(self, agent: AgentT_contra, buffer: Buffer, steps: int) -> list[EpisodeStats]: ...
 
     def state_dict(self) -> dict[str, Any]: ...
 
@@ -214,12 +221,11 @@ class CsvLog:
 
     def _rewrite(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(self.path, overwrite=True) as tmp:
-            with tmp.open("w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=self.header)
-                if self.header:
-                    w.writeheader()
-                w.writerows(self.rows)
+        with atomic_path(self.path, overwrite=True) as tmp, tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.header)
+            if self.header:
+                w.writeheader()
+            w.writerows(self.rows)
 
     def write(self, row: Mapping[str, Any]) -> None:
         row = {k: _fmt(v) for k, v in row.items()}
@@ -296,7 +302,9 @@ def load_checkpoint(path: Path, *, key: str, device: torch.device) -> dict[str, 
                 f"{path}: refused: the file holds a Python object ({unsafe.group(1)}), not only tensors and plain "
                 "containers; offshift never unpickles a checkpoint, and its own checkpoints never need it"
             ) from None
-        raise DamagedCheckpoint(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {_last_line(exc)})") from None
+        raise DamagedCheckpoint(
+            f"{path}: not a loadable checkpoint ({type(exc).__name__}: {_last_line(exc)})"
+        ) from None
     except (OSError, MemoryError) as exc:
         # The file may be fine: the disk, the permissions or the memory failed. Never set such a
         # checkpoint aside as damaged (a later resume would then start over).
@@ -305,12 +313,16 @@ def load_checkpoint(path: Path, *, key: str, device: torch.device) -> dict[str, 
     except Exception as exc:  # noqa: BLE001 - a truncated zip, EOF, a bad magic number: many types
         if isinstance(exc, RuntimeError) and "out of memory" in str(exc).lower():  # CUDA OOM
             raise CheckpointError(f"{path}: out of memory while loading the checkpoint; it is left as it is") from None
-        raise DamagedCheckpoint(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {_first_line(exc)})") from None
+        raise DamagedCheckpoint(
+            f"{path}: not a loadable checkpoint ({type(exc).__name__}: {_first_line(exc)})"
+        ) from None
     if not isinstance(state, dict) or "format" not in state:
         raise DamagedCheckpoint(f"{path}: not an offshift checkpoint (no format field)")
     if state["format"] != CHECKPOINT_FORMAT:  # written by another offshift version: readable, not ours to discard
-        raise CheckpointError(f"{path}: checkpoint format {state['format']!r}, this offshift reads {CHECKPOINT_FORMAT}; "
-                              "resume it with the offshift version that wrote it")
+        raise CheckpointError(
+            f"{path}: checkpoint format {state['format']!r}, this offshift reads {CHECKPOINT_FORMAT}; "
+            "resume it with the offshift version that wrote it"
+        )
     if state.get("key") != key:
         raise CheckpointError(
             f"{path}: checkpoint belongs to another configuration (config hash {state.get('key')}, "
@@ -369,7 +381,7 @@ class _Interrupt:
         self._previous: Any = None
         self._installed = False
 
-    def __enter__(self) -> "_Interrupt":
+    def __enter__(self) -> _Interrupt:
         if threading.current_thread() is threading.main_thread():
             self._previous = signal.signal(signal.SIGINT, self._handle)
             self._installed = True
@@ -411,7 +423,7 @@ class Trainer:
         records: Sequence[RunRecord],
         out_dir: str | os.PathLike[str],
         checkpoint_key: str,
-        collector: Collector | None = None,
+        collector: Collector[Any] | None = None,
         progress: bool | None = None,
         on_step: Callable[[int], None] | None = None,
         batch_size: int | None = None,
@@ -471,7 +483,9 @@ class Trainer:
         keep = self.step if resume else None  # a fresh run starts its logs afresh
         self.log = CsvLog(self.out_dir / "log.csv", keep_until=keep)
         self.eval_log = CsvLog(self.out_dir / "eval.csv", keep_until=keep)
-        self.episode_log = CsvLog(self.out_dir / "episodes.csv", keep_until=keep) if self.collector is not None else None
+        self.episode_log = (
+            CsvLog(self.out_dir / "episodes.csv", keep_until=keep) if self.collector is not None else None
+        )
         self.tb = _tensorboard(self.out_dir, purge_step=self.step + 1 if resume and self.step else None)
         self._write_records("running", None)
 
@@ -500,7 +514,8 @@ class Trainer:
                         self.on_step(self.step)
                     due_log = self.step % cfg.log_every == 0 or self.step == cfg.steps
                     due_eval = (cfg.eval_every and self.step % cfg.eval_every == 0) or self.step == cfg.steps
-                    due_ckpt = (cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0) or self.step == cfg.steps
+                    due_ckpt = ((cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0)
+                                or self.step == cfg.steps)
                     if due_log or due_eval or due_ckpt:
                         self._sync()
                         self.train_time += time.perf_counter() - seg
@@ -647,11 +662,14 @@ class Trainer:
         # over, that would make member m's later scores depend on the other members: every
         # evaluation starts from the act-noise state training left, and leaves it there.
         gen = getattr(self.agent, "act_generator", None)
-        saved = gen.get_state() if isinstance(gen, torch.Generator) else None
+        if not isinstance(gen, torch.Generator):
+            gen = None
+        saved = None if gen is None else gen.get_state()
         try:
-            result = self.eval_spec.run(agent_act_fn(self.agent), num_policies=self.agent.num_policies, device=self.device)
+            result = self.eval_spec.run(agent_act_fn(self.agent), num_policies=self.agent.num_policies,
+                                        device=self.device)
         finally:
-            if saved is not None:
+            if gen is not None and saved is not None:
                 gen.set_state(saved)
         for p, curve in enumerate(self.curves):
             point = EvalPoint(
@@ -787,7 +805,9 @@ class Trainer:
                 "resume with at least that many steps"
             )
         if len(self.curves) != self.agent.num_policies:
-            raise CheckpointError(f"{path}: checkpoint has {len(self.curves)} policies, this run {self.agent.num_policies}")
+            raise CheckpointError(
+                f"{path}: checkpoint has {len(self.curves)} policies, this run {self.agent.num_policies}"
+            )
         self.last_checkpoint_step = self.step
 
     # -- records ------------------------------------------------------------------------

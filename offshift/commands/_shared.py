@@ -10,7 +10,8 @@ import json
 import math
 import re
 import shlex
-from typing import TYPE_CHECKING, Any, Iterable
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
 
 from offshift.errors import ConfigError
 
@@ -73,12 +74,14 @@ def shifts_arg(args: argparse.Namespace) -> tuple[float, ...] | None:
 def parse_shifts(text: str) -> tuple[float, ...]:
     """``"0,1,8,-8"`` -> ``(0.0, 1.0, 8.0, -8.0)``; :class:`ConfigError` naming the bad item."""
     items = [s.strip() for s in text.split(",")]
-    out = []
+    out: list[float] = []
     for s in items:
         try:
             v = float(s)
         except ValueError:
-            raise ConfigError(f"--shifts: '{s}' is not a number (expected a comma-separated list like 0,1,8,-8)") from None
+            raise ConfigError(
+                f"--shifts: '{s}' is not a number (expected a comma-separated list like 0,1,8,-8)"
+            ) from None
         if not math.isfinite(v):
             raise ConfigError(f"--shifts: '{s}' is not a finite number")
         if v in out:  # -0 == 0: one shift, one run key

@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also fail when a seed's score is not exactly the reference's (a deterministic CPU reference)")
     p.add_argument("--two-sided", action="store_true", help="also fail when a mean lies above the interval")
     p.add_argument("--allow-missing", action="store_true", help="pass although some reference rows have no runs")
-    p.add_argument("--require-all", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
+    # the default now; kept for old scripts
+    p.add_argument("--require-all", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=run)
 
 

@@ -101,7 +101,8 @@ def _local_datasets(root: Any) -> tuple[dict[str, dict[str, Any]], dict[str, str
             broken[dataset_id] = f"{meta}: no metadata.json"
             continue
         except (OSError, ValueError, RecursionError) as exc:
-            broken[dataset_id] = f"{meta}: unreadable metadata.json ({type(exc).__name__}: {' '.join(str(exc).split())[:120]})"
+            reason = " ".join(str(exc).split())[:120]
+            broken[dataset_id] = f"{meta}: unreadable metadata.json ({type(exc).__name__}: {reason})"
             continue
         if not isinstance(raw, dict):
             broken[dataset_id] = f"{meta}: metadata.json is not a JSON object"
@@ -215,7 +216,8 @@ def run_info(args: argparse.Namespace) -> int:
         f"source      {s['source']}",
         f"env         {s['env_id'] or '-'}",
         f"size        {s['transitions']} transitions, {s['episodes']} episodes; "
-        f"obs {tuple(s['observation_shape'])} {data.observations.dtype}, act {tuple(s['action_shape'])} {data.actions.dtype}",
+        f"obs {tuple(s['observation_shape'])} {data.observations.dtype}, "
+        f"act {tuple(s['action_shape'])} {data.actions.dtype}",
         f"ends        {s['terminations']} terminations, {s['truncations']} truncations",
         f"ep. length  {_stat(s['episode_length'])}",
         f"ep. return  {_stat(s['episode_return'])}",

@@ -53,19 +53,26 @@ def register(subparsers: Any) -> None:
 
     p = subparsers.add_parser("online", help="train TD3/RRS/DQN/RND online", description=DESCRIPTION)
     p.add_argument("--algo", required=True, choices=names("online"))
-    p.add_argument("--env", required=True, metavar="ID", help="gymnasium or MiniGrid id, e.g. Hopper-v5, MiniGrid-FourRooms-7x7-v0")
+    p.add_argument("--env", required=True, metavar="ID",
+                   help="gymnasium or MiniGrid id, e.g. Hopper-v5, MiniGrid-FourRooms-7x7-v0")
     p.add_argument("--steps", type=int, required=True, help="environment steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="paper", help="paper (the authors' settings), small, or cleanrl (dqn/rnd)")
     add_shifts_flag(p, "reward shifts b, comma-separated, one member per shift: one for td3/dqn/rnd "
                        "(paper: DQN -0.5, RND -1.0/-1.5; Humanoid -5 removes the alive bonus), one per critic "
                        "pair for rrs (e.g. --shifts=-0.5,0,0.5)", aliases=("--shift", "--reward-shift"))
-    p.add_argument("--batch-size", type=int, default=None, help="the algorithm config's batch_size (default: the algorithm's)")
-    p.add_argument("--num-critics", type=int, default=None, metavar="K", help="ensemble/bootstrapped/rrs: pairs or heads (default 3)")
-    p.add_argument("--shift-range", type=float, default=None, metavar="R", help="rrs: evenly spaced shifts in [-R, R] (default 0.5)")
-    p.add_argument("--switch-every", type=int, default=None, help="rrs/ensemble/bootstrapped: env steps between redraws (default 1000)")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override an algorithm Config field (repeatable)")
-    p.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE", help="training-env keyword (repeatable), e.g. healthy_reward=0")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="the algorithm config's batch_size (default: the algorithm's)")
+    p.add_argument("--num-critics", type=int, default=None, metavar="K",
+                   help="ensemble/bootstrapped/rrs: pairs or heads (default 3)")
+    p.add_argument("--shift-range", type=float, default=None, metavar="R",
+                   help="rrs: evenly spaced shifts in [-R, R] (default 0.5)")
+    p.add_argument("--switch-every", type=int, default=None,
+                   help="rrs/ensemble/bootstrapped: env steps between redraws (default 1000)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override an algorithm Config field (repeatable)")
+    p.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE",
+                   help="training-env keyword (repeatable), e.g. healthy_reward=0")
     p.add_argument("--buffer-size", type=int, default=None, help="replay capacity (default: the algorithm's)")
     p.add_argument("--timeouts-as-terminals", action="store_true",
                    help="store a time-limit truncation as a terminal (old gym's done, as the authors' release did); "
@@ -73,10 +80,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--eval-every", type=int, default=5000, help="env steps between evaluations (0 = only at the end)")
     p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--checkpoint-every", type=int, default=5000, help="env steps between checkpoints (0 = only at the end)")
+    p.add_argument("--checkpoint-every", type=int, default=5000,
+                   help="env steps between checkpoints (0 = only at the end)")
     p.add_argument("--keep-checkpoints", type=int, default=2, help="most recent checkpoints kept (default 2)")
     p.add_argument("--log-every", type=int, default=1000, help="env steps between log rows")
-    p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings; a larger --steps extends a finished run)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT's latest checkpoint (same settings; a larger --steps extends a "
+                        "finished run)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR")
     accept_negative_lists(p)

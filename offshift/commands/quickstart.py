@@ -38,8 +38,10 @@ DESCRIPTION = (
 
 
 def register(subparsers: Any) -> None:
-    p = subparsers.add_parser("quickstart", help="BCQ and CQL, shift 0 vs +8, on a shipped Hopper dataset", description=DESCRIPTION)
-    p.add_argument("--dataset", default=None, help=f"dataset card, id or path (default: the first shipped of {', '.join(PREFERRED_DATASETS)})")
+    p = subparsers.add_parser("quickstart",
+                              help="BCQ and CQL, shift 0 vs +8, on a shipped Hopper dataset", description=DESCRIPTION)
+    p.add_argument("--dataset", default=None,
+                   help=f"dataset card, id or path (default: the first shipped of {', '.join(PREFERRED_DATASETS)})")
     p.add_argument("--algos", default="bcq,cql", help="comma-separated offline algorithms (default bcq,cql)")
     p.add_argument("--shifts", default="0,8", help="comma-separated shifts (default 0,8)")
     p.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
@@ -47,7 +49,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--eval-episodes", type=int, default=5)
     p.add_argument("--terminal-mode", default="plain")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the small nets gain little from more)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: the small nets gain little from more)")
     p.add_argument("--out", default="runs/quickstart", metavar="DIR")
     p.add_argument("--no-progress", action="store_true")
     from offshift.commands._shared import accept_negative_lists
@@ -124,7 +127,8 @@ def quickstart(
                 ),
             )
             run_dir = Path(out) / f"{algo}-seed{seed}"
-            records += train_offline(run, run_dir, resume=True, progress=progress, data=data, command="offshift quickstart")
+            records += train_offline(run, run_dir, resume=True, progress=progress, data=data,
+                                     command="offshift quickstart")
     return records
 
 
@@ -152,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(records))
     refs = records[0].references if records else None
     if refs is not None:
-        print(f"score = 100*(return - {refs['min_score']:g})/({refs['max_score']:g} - {refs['min_score']:g}); {refs['source']}")
+        lo, hi = refs["min_score"], refs["max_score"]
+        print(f"score = 100*(return - {lo:g})/({hi:g} - {lo:g}); {refs['source']}")
     print(f"{args.steps} updates per run at the small preset: a smoke-scale look, not a result. Records: {args.out}/")
     return 0

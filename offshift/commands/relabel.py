@@ -29,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "makes Q' = k*Q + b/(1-gamma) exactly."
         ),
     )
-    p.add_argument("source", metavar="SOURCE", help="a .hdf5 file (D4RL), a Minari id or folder, or a dataset card name")
+    p.add_argument("source", metavar="SOURCE",
+                   help="a .hdf5 file (D4RL), a Minari id or folder, or a dataset card name")
     p.add_argument("--shift", "-b", type=float, required=True, metavar="B", help="additive shift b")
     p.add_argument("--scale", "-k", type=float, default=1.0, metavar="K", help="reward scale k > 0 (default 1)")
     p.add_argument(

@@ -38,8 +38,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--max-runs must be >= 1, got {args.max_runs}")
     if args.address is not None and args.executor != "ray":
         raise ConfigError(f"--address names a Ray cluster; it needs --executor ray (got --executor {args.executor})")
-    summary = sweep(args.spec, args.results, workers=args.workers, threads=args.threads, executor=args.executor, address=args.address,
-                    command=args.command_line, dry_run=args.dry_run, only=parse_only(args.only),
+    summary = sweep(args.spec, args.results, workers=args.workers, threads=args.threads, executor=args.executor,
+                    address=args.address, command=args.command_line, dry_run=args.dry_run, only=parse_only(args.only),
                     max_runs=args.max_runs or MAX_RUNS)
     if args.dry_run:
         print(f"{summary['runs']} runs, {summary['skipped']} done, {summary['jobs']} jobs to run:")

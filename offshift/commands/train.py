@@ -34,15 +34,18 @@ def register(subparsers: Any) -> None:
 
     p = subparsers.add_parser("train", help="train BCQ/CQL offline on (shifted) data", description=DESCRIPTION)
     p.add_argument("--algo", required=True, help=f"offline algorithm: {', '.join(names('offline'))}")
-    p.add_argument("--dataset", required=True, metavar="ID_OR_PATH", help="dataset card name, Minari id, or .hdf5/.npz path")
+    p.add_argument("--dataset", required=True, metavar="ID_OR_PATH",
+                   help="dataset card name, Minari id, or .hdf5/.npz path")
     add_shifts_flag(p, "reward shifts b, comma-separated, one member per shift trained side by side "
                        "(default 0), e.g. --shifts=0,1,8,20,50,-8")
     p.add_argument("--scale", default="1", metavar="K", help="reward scale k in k*r + b (default 1)")
     p.add_argument("--terminal-mode", default="plain", help="plain (the paper's shift) or absorbing (policy-invariant)")
-    p.add_argument("--gamma", default=None, help="discount for the absorbing relabel / init offset (default: the algorithm's)")
+    p.add_argument("--gamma", default=None,
+                   help="discount for the absorbing relabel / init offset (default: the algorithm's)")
     p.add_argument("--shift-via", default="relabel", help="relabel (rewards k*r+b) or init (Q offset -b/(1-gamma))")
     p.add_argument("--preset", default="paper", help="paper (the authors' settings) or small (minutes on two cores)")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override an algorithm Config field (repeatable)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override an algorithm Config field (repeatable)")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument(
         "--threads",
@@ -55,7 +58,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=None,
                    help="the algorithm config's batch_size (default: the algorithm's, BCQ 100, CQL 256)")
-    p.add_argument("--eval-every", type=int, default=5000, help="evaluate every N steps (and at the end); 0 = only at the end")
+    p.add_argument("--eval-every", type=int, default=5000,
+                   help="evaluate every N steps (and at the end); 0 = only at the end")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=5000, help="0 = only at the end")
     p.add_argument("--log-every", type=int, default=1000)
@@ -66,7 +70,9 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="shift data whose provenance already records a relabel (the shifts compose; the record says the total)",
     )
-    p.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint (same settings; a larger --steps extends a finished run)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT's latest checkpoint (same settings; a larger --steps extends a "
+                        "finished run)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR")
     accept_negative_lists(p)
@@ -74,8 +80,10 @@ def register(subparsers: Any) -> None:
 
 
 def _float(name: str, text: str | None) -> float | None:
-    if text is None:
-        return None
+    return None if text is None else _number(name, text)
+
+
+def _number(name: str, text: str) -> float:
     try:
         return float(text)
     except ValueError:
@@ -110,7 +118,7 @@ def build_run(args: argparse.Namespace) -> Any:
         dataset=args.dataset,
         trainer=trainer,
         shifts=shifts,
-        scale=_float("--scale", args.scale),
+        scale=_number("--scale", args.scale),  # default "1": never None
         terminal_mode=args.terminal_mode,
         gamma=gamma,
         shift_via=args.shift_via,
