@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -125,7 +126,7 @@ class Buffer:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self.capacity = int(capacity)
         self.device = torch.device(device)
-        f32 = dict(dtype=torch.float32, device=self.device)
+        f32: dict[str, Any] = dict(dtype=torch.float32, device=self.device)
         self.observations = torch.zeros((capacity, *obs_shape), **f32)
         self.next_observations = torch.zeros((capacity, *obs_shape), **f32)
         if discrete_actions:
@@ -150,7 +151,7 @@ class Buffer:
         device: str | torch.device = "cpu",
         seed: int = 0,
         discrete_actions: bool = False,
-    ) -> "Buffer":
+    ) -> Buffer:
         """An offline buffer holding all of ``data``; ``rewards`` is ``[N, M]`` (default: raw, M=1)."""
         if rewards is None:
             rewards = data.rewards.astype(np.float32)[:, None]
@@ -240,11 +241,11 @@ class Buffer:
             }
         return state
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
-        self.generator.set_state(state["generator"])  # type: ignore[arg-type]
-        self.size = int(state["size"])  # type: ignore[arg-type]
-        self.pos = int(state["pos"])  # type: ignore[arg-type]
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
+        self.size = int(state["size"])
+        self.pos = int(state["pos"])
         data = state.get("data")
         if data is not None:
-            for name, value in data.items():  # type: ignore[union-attr]
+            for name, value in data.items():
                 getattr(self, name)[: self.size] = value.to(self.device)

@@ -20,7 +20,8 @@ the number of *outputs* -- hidden biases 0.1, and the last layer's weight and bi
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Iterator, Sequence
+from typing import TYPE_CHECKING, overload
 
 import torch
 from torch import nn
@@ -81,11 +82,29 @@ class VectorizedLinear(nn.Module):
             if bias_bound is not None:
                 self.bias[m, 0].copy_(torch.empty(self.out_features).uniform_(-bias_bound, bias_bound, generator=g))
             else:
+                assert bias is not None  # one of the two, asserted above
                 self.bias[m].fill_(bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         assert x.dim() == 3 and x.shape[0] == self.members, (x.shape, self.members)
         return torch.baddbmm(self.bias, x, self.weight)  # [M, B, out]
+
+
+class LinearStack(nn.ModuleList):
+    """The ``nn.ModuleList`` of a :class:`VectorizedMLP`'s layers, typed: its items are
+    :class:`VectorizedLinear` (``nn.ModuleList`` types them as any ``nn.Module``). Nothing
+    else differs: the same modules, state-dict keys and slicing."""
+
+    if TYPE_CHECKING:
+        def __iter__(self) -> Iterator[VectorizedLinear]: ...
+
+        @overload
+        def __getitem__(self, idx: slice) -> LinearStack: ...
+
+        @overload
+        def __getitem__(self, idx: int) -> VectorizedLinear: ...
+
+        def __getitem__(self, idx: int | slice) -> VectorizedLinear | LinearStack: ...
 
 
 INIT_SCHEMES = ("torch", "rlkit")
@@ -115,7 +134,7 @@ class VectorizedMLP(nn.Module):
         if init not in INIT_SCHEMES:
             raise ValueError(f"init must be one of {', '.join(INIT_SCHEMES)}, got {init!r}")
         sizes = [in_features, *hidden, out_features]
-        self.layers = nn.ModuleList(VectorizedLinear(a, b, members) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.layers = LinearStack(VectorizedLinear(a, b, members) for a, b in zip(sizes[:-1], sizes[1:]))
         self.activation = activation()
         self.members = members
         for i, layer in enumerate(self.layers):
@@ -147,6 +166,6 @@ def expand_members(x: torch.Tensor, members: int) -> torch.Tensor:
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging ``target <- tau*source + (1-tau)*target`` with fused foreach ops."""
-    t_params = list(target.parameters())
-    s_params = list(source.parameters())
+    t_params: list[torch.Tensor] = list(target.parameters())
+    s_params: list[torch.Tensor] = list(source.parameters())
     torch._foreach_lerp_(t_params, s_params, tau)

@@ -286,7 +286,8 @@ class BCQ:
         z = C.randn((b, n, self.latent_dim), self.act_generator, obs).clamp(-cfg.latent_clip, cfg.latent_clip)
         rep = obs[:, :, None, :].expand(m, b, n, self.obs_dim)  # [M, B, n, O]
         sampled = decode(
-            self.decoder, rep.reshape(1, m * b * n, -1), z.expand(m, b, n, -1).reshape(1, m * b * n, -1), self.max_action
+            self.decoder, rep.reshape(1, m * b * n, -1), z.expand(m, b, n, -1).reshape(1, m * b * n, -1),
+            self.max_action,
         ).view(m, b * n, -1)  # [M, B*n, A]
         rep = rep.reshape(m, b * n, -1)
         a = perturb(self.actor, rep, sampled, phi=cfg.phi, max_action=self.max_action)  # [M, B*n, A]

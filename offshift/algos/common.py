@@ -27,7 +27,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable, Iterable, Mapping, Sequence, TypeVar
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -88,14 +89,17 @@ def check_make_args(
     bounded Box, ``symmetric`` ``[-k, k]`` where its actor assumes it), ``members >= 1`` and
     ``init_offsets`` of shape ``[members]``."""
     if discrete and not spaces.discrete:
-        raise ConfigError(f"{algo} needs a discrete action space; this one is continuous ({spaces.action_dim}-dimensional)")
+        raise ConfigError(f"{algo} needs a discrete action space; this one is continuous "
+                          f"({spaces.action_dim}-dimensional)")
     if not discrete:
         if spaces.discrete:
-            raise ConfigError(f"{algo} needs a continuous (Box) action space; this one has {spaces.action_dim} discrete actions")
+            raise ConfigError(f"{algo} needs a continuous (Box) action space; this one has {spaces.action_dim} "
+                              "discrete actions")
         if spaces.action_high is None or spaces.action_low is None:
             raise ConfigError(f"{algo} needs the action bounds (Spaces.action_low/action_high)")
         if symmetric and any(abs(lo + hi) > 1e-6 for lo, hi in zip(spaces.action_low, spaces.action_high)):
-            raise ConfigError(f"{algo} assumes symmetric action bounds [-k, k], got {spaces.action_low}..{spaces.action_high}")
+            raise ConfigError(f"{algo} assumes symmetric action bounds [-k, k], got "
+                              f"{spaces.action_low}..{spaces.action_high}")
     check_int("members", members, minimum=1)
     if init_offsets is not None and tuple(torch.as_tensor(init_offsets).shape) != (members,):
         raise ConfigError(f"init_offsets must have shape [members]=[{members}], got {tuple(init_offsets.shape)}")
@@ -106,7 +110,8 @@ def resolve_members(algo: str, members: int | None, implied: int) -> int:
     if members is None:
         return implied
     if members != implied:
-        raise ConfigError(f"'{algo}' has {implied} member(s) by its config (one per shift / critic pair); members={members} disagrees")
+        raise ConfigError(f"'{algo}' has {implied} member(s) by its config (one per shift / critic pair); "
+                          f"members={members} disagrees")
     return members
 
 
@@ -183,6 +188,8 @@ def mlp_forward(
     """
     n = len(mlp.layers)
     relu = isinstance(mlp.activation, nn.ReLU)
+    w: torch.Tensor
+    b: torch.Tensor
     for i, layer in enumerate(mlp.layers):
         w, b = layer.weight, layer.bias
         if members is not None:

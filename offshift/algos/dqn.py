@@ -103,11 +103,13 @@ class Config:
     buffer_size: int = 1_000_000
     """Replay capacity (Exploration-RND/README.md commands: --buffer_size 1000000)."""
     start_steps: int = 0
-    """Uniform random actions and no updates for this many env steps (dqn_rnd.py run_episode: update_model() from the first step)."""
+    """Uniform random actions and no updates for this many env steps (dqn_rnd.py run_episode:
+    update_model() from the first step)."""
     train_frequency: int = 1
     """Env steps per update (dqn_rnd.py run_episode: one update_model() per env step)."""
     tau: float = 0.05
-    """Target Polyak rate per target update (dqn_rnd.py run_episode: target = 0.05*param + 0.95*target every step; 1.0 = hard copy)."""
+    """Target Polyak rate per target update (dqn_rnd.py run_episode: target = 0.05*param +
+    0.95*target every step; 1.0 = hard copy)."""
     target_update_period: int = 1
     """Updates between target updates (release: 1)."""
     loss: str = "huber"
@@ -117,9 +119,11 @@ class Config:
     eps_end: float = 0.05
     """Final epsilon (dqn_rnd.py DQN_RND.__init__: epsi_low = 0.05)."""
     eps_decay: float = 200.0
-    """Exponential: time constant in env steps (dqn_rnd.py DQN_RND.__init__: decay = 200); linear: steps to reach eps_end."""
+    """Exponential: time constant in env steps (dqn_rnd.py DQN_RND.__init__: decay = 200);
+    linear: steps to reach eps_end."""
     eps_schedule: str = "exponential"
-    """exponential: end + (start-end) exp(-t/decay), t = 1 at the first step (dqn_rnd.py run_episode); linear: CleanRL's linear_schedule."""
+    """exponential: end + (start-end) exp(-t/decay), t = 1 at the first step (dqn_rnd.py
+    run_episode); linear: CleanRL's linear_schedule."""
     shifts: tuple[float, ...] = (0.0,)
     """Reward shift b_m of each member (paper: DQN -0.5, RND -1.0, RND -1.5); online collection
     drives one member, more are a sweep trained side by side on the same minibatches."""
@@ -217,7 +221,7 @@ def make(
     device: str | torch.device = "cpu",
     init_offsets: torch.Tensor | None = None,
     dtype: torch.dtype | None = None,
-) -> "DQN":
+) -> DQN:
     """Build a DQN(+RND) agent with one member per entry of ``config.shifts``."""
     name = "rnd" if config.rnd else "dqn"
     members = C.resolve_members(name, members, len(config.reward_shifts))
@@ -252,8 +256,9 @@ class DQN:
         self.rnd_target: VectorizedMLP | None = None
         self.rnd_predictor: VectorizedMLP | None = None
         if cfg.rnd:
+            # the fixed random network
             self.rnd_target = C.make_mlp(obs_dim, cfg.rnd_hidden, cfg.rnd_out, 1, seed=seed,
-                                         stream=STREAM_RND_TARGET).to(device, dtype).requires_grad_(False)  # fixed random network
+                                         stream=STREAM_RND_TARGET).to(device, dtype).requires_grad_(False)
             self.rnd_predictor = C.make_mlp(obs_dim, cfg.rnd_hidden, cfg.rnd_out, 1, seed=seed,
                                             stream=STREAM_RND_PREDICTOR).to(device, dtype)
             self.predictor_optimizer = C.adam(self.rnd_predictor.parameters(), cfg.rnd_lr)
@@ -395,7 +400,8 @@ class DQN:
         state["epsilon"] = self.epsilon
         if self.rnd_predictor is not None:
             # the accumulated gradients are part of the release optimizer's state
-            state["rnd_grads"] = [None if p.grad is None else p.grad.detach().clone() for p in self.rnd_predictor.parameters()]
+            state["rnd_grads"] = [None if p.grad is None else p.grad.detach().clone()
+                                  for p in self.rnd_predictor.parameters()]
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:

@@ -20,9 +20,10 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import ModuleType
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -162,7 +163,8 @@ def spec(name: str | AlgorithmSpec, *, kind: str | None = None) -> AlgorithmSpec
     else:
         found = _BY_NAME.get(name)
     if found is None or (kind is not None and found.kind != kind):
-        other = f" here (it trains {found.kind}: offshift {'train' if found.kind == 'offline' else 'online'})" if found else ""
+        other = (f" here (it trains {found.kind}: offshift {'train' if found.kind == 'offline' else 'online'})"
+                 if found else "")
         raise ConfigError(f"unknown algorithm '{name}'{other}; choose one of {', '.join(names(kind))}")
     return found
 
@@ -200,7 +202,8 @@ def make_config(
         raise ConfigError(f"unknown preset '{preset}' for '{s.name}'; choose one of {', '.join(sorted(presets))}")
     unknown = sorted(set(given) - config_fields)
     if unknown:
-        raise ConfigError(f"'{s.name}' has no option {', '.join(unknown)}; its options are {', '.join(sorted(config_fields))}")
+        raise ConfigError(f"'{s.name}' has no option {', '.join(unknown)}; its options are "
+                          f"{', '.join(sorted(config_fields))}")
     for k, v in s.implied.items():
         if k in given and given[k] != v:
             raise ConfigError(f"'{s.name}' implies {k}={v!r}; got {k}={given[k]!r} (choose the algorithm by its name)")
@@ -308,7 +311,7 @@ class Spaces:
         return float(max(abs(x) for x in self.action_high))
 
     @classmethod
-    def from_gym(cls, observation_space: Any, action_space: Any) -> "Spaces":
+    def from_gym(cls, observation_space: Any, action_space: Any) -> Spaces:
         from gymnasium import spaces as gs
 
         if not isinstance(observation_space, gs.Box):

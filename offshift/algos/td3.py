@@ -220,7 +220,7 @@ def make(
     device: str | torch.device = "cpu",
     init_offsets: torch.Tensor | None = None,
     dtype: torch.dtype | None = None,
-) -> "TD3":
+) -> TD3:
     """Build a TD3-family agent; ``members`` (None: the config's K) must equal ``config.K``."""
     members = C.resolve_members(config.variant, members, config.K)
     # TD3 squashes onto [low, high] (TD3.py scales by max_action; offshift by each bound): any finite Box
@@ -248,7 +248,7 @@ class TD3:
         self.obs_dim, self.act_dim = o, a = spaces.obs_dim, spaces.action_dim
 
         assert spaces.action_low is not None and spaces.action_high is not None
-        like = dict(dtype=dtype, device=device)
+        like: dict[str, Any] = dict(dtype=dtype, device=device)
         self.action_low = torch.tensor(spaces.action_low, **like)  # [act]
         self.action_high = torch.tensor(spaces.action_high, **like)  # [act]
         self.action_scale = (self.action_high - self.action_low) / 2  # half range, as TD3's main.py scales noise
@@ -321,7 +321,8 @@ class TD3:
         obs, actions, rewards, next_obs, not_done = C.batch_tensors(batch, self.dtype, self.device, K)
         masks = None
         if self.bootstrapped:
-            assert batch.masks is not None and batch.masks.shape[1] == K, "bootstrapped-td3 needs a buffer with K mask columns"
+            assert batch.masks is not None and batch.masks.shape[1] == K, \
+                "bootstrapped-td3 needs a buffer with K mask columns"
             masks = batch.masks.to(self.device, self.dtype)  # [B, K]
         self.num_updates += 1
 
@@ -340,11 +341,13 @@ class TD3:
             a = self._pi(self.actor, obs)  # [heads, B, act]
             x = torch.cat([obs[None].expand(self.heads, -1, -1), a], dim=-1)  # [heads, B, o+a]
             if self.bootstrapped:
-                q_pi = C.mlp_forward(self.critic, x, detach_params=True, members=slice(0, K)).squeeze(-1)  # [K, B] head k's own Q1
+                # [K, B]: head k's own Q1
+                q_pi = C.mlp_forward(self.critic, x, detach_params=True, members=slice(0, K)).squeeze(-1)
                 actor_loss = -self._masked_mean(q_pi, masks).sum()
             else:
                 k = self.driver
-                actor_loss = -C.mlp_forward(self.critic, x, detach_params=True, members=slice(k, k + 1)).mean()  # Q1 of the driving pair
+                # Q1 of the driving pair
+                actor_loss = -C.mlp_forward(self.critic, x, detach_params=True, members=slice(k, k + 1)).mean()
             self.actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_optimizer.step()
@@ -380,7 +383,8 @@ class TD3:
 
     def _add_exploration_noise(self, a: torch.Tensor) -> torch.Tensor:
         eps = C.randn(a.shape, self.generator, a)
-        return torch.max(torch.min(a + eps * self.config.exploration_noise * self.action_scale, self.action_high), self.action_low)
+        noisy = a + eps * self.config.exploration_noise * self.action_scale
+        return torch.max(torch.min(noisy, self.action_high), self.action_low)
 
     @torch.no_grad()
     def explore(self, observation: torch.Tensor, *, step: int) -> torch.Tensor:
