@@ -42,17 +42,16 @@ import re
 import shlex
 import sys
 from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
 from offshift import stats
-from offshift.atomic import atomic_path, write_text_atomic
+from offshift.atomic import atomic_path, check_writable, write_text_atomic
 from offshift.errors import OffshiftError
-from offshift.atomic import check_writable
-from offshift.records import RunRecord, code_version, now_iso, record_files
+from offshift.records import EvalPoint, RunRecord, code_version, now_iso, record_files
 
 METRICS = ("eval", "train")
 TRAIN_WINDOW = 0.10
@@ -214,7 +213,8 @@ def run_score(rec: RunRecord, *, metric: str = "eval", source: str | None = None
     raw = float(np.mean(returns))
     stored = _finite(fin.mean_return, where, "final.mean_return")
     if not math.isclose(stored, raw, rel_tol=1e-6, abs_tol=1e-6):
-        raise LeaderboardError(f"{where}: field final.mean_return = {stored!r} is not the mean of final.returns ({raw!r})")
+        raise LeaderboardError(f"{where}: field final.mean_return = {stored!r} is not the mean of final.returns "
+                               f"({raw!r})")
     refs = rec.references
     if refs is None:
         if fin.normalized_score is not None:
@@ -279,7 +279,7 @@ class Row:
         }
 
 
-def _r(x: float | None, nd: int = 6) -> object:
+def _r(x: float | None, nd: int = 6) -> float | str:
     if x is None or not math.isfinite(x):
         return ""
     return round(float(x), nd)
@@ -370,6 +370,9 @@ def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS, base
         cell, base, pr = cells[key], base_of[key], paired.get(key)
         order = np.argsort(cell.seeds)
         scores = np.asarray(cell.scores)[order]
+        p_improve = None  # against the baseline row, for a paired (hence based) cell
+        if pr is not None and base is not None:
+            p_improve = stats.probability_of_improvement(scores, np.asarray(cells[base].scores))
         if base is None:
             verdict = "no baseline"
         elif base == key:
@@ -377,7 +380,7 @@ def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS, base
         elif key not in adj:
             verdict = f"not judged: n < {stats.MIN_PAIRS}"
         elif adj[key] <= stats.ALPHA:
-            verdict = "better" if pr.diff[0] > 0 else "worse"  # type: ignore[union-attr]
+            verdict = "better" if paired[key].diff[0] > 0 else "worse"
         else:
             verdict = "no difference shown"
         rows.append(Row(
@@ -392,7 +395,7 @@ def build_rows(records: Sequence[RunRecord], *, reps: int = BOOTSTRAP_REPS, base
             score_from=metric,
             compared_with="b=0" if baseline is None else f"{baseline} b=0",
             paired=pr,
-            p_improve=None if pr is None else stats.probability_of_improvement(scores, np.asarray(cells[base].scores)),  # type: ignore[index]
+            p_improve=p_improve,
             p_holm=adj.get(key),
             verdict=verdict,
         ))
@@ -462,7 +465,8 @@ def _agg_key(row: Row) -> tuple[str, str, str, str, str]:
     return (score_scale(row), k.algorithm, k.preset, k.terminal_mode, k.shift)
 
 
-def build_aggregates(rows: Sequence[Row], *, reps: int = BOOTSTRAP_REPS, baseline: str | None = None) -> list[Aggregate]:
+def build_aggregates(rows: Sequence[Row], *, reps: int = BOOTSTRAP_REPS,
+                     baseline: str | None = None) -> list[Aggregate]:
     """rliable's aggregates per (scale, algorithm, preset, terminal mode, shift) across tasks."""
     groups: dict[tuple[str, ...], list[Row]] = defaultdict(list)
     for row in rows:
@@ -553,17 +557,20 @@ def _stats_paragraph(rows: Sequence[Row], baseline: str | None) -> str:
     counts = verdict_counts(rows)
     floor = ""
     if ns:
-        floor = (f" With n pairs the smallest attainable p is 2/2^n ({', '.join(f'n = {n}: {stats.min_attainable_p(n):.2g}' for n in ns)})"
-                 f", and Holm needs the smallest p of the {len(judged)} judged cells below {stats.ALPHA / len(judged):.2g}.")
+        floors = ", ".join(f"n = {n}: {stats.min_attainable_p(n):.2g}" for n in ns)
+        floor = (f" With n pairs the smallest attainable p is 2/2^n ({floors}), and Holm needs the smallest p of the "
+                 f"{len(judged)} judged cells below {stats.ALPHA / len(judged):.2g}.")
     compared = sum(r.paired is not None for r in rows)
     if compared:
         need = stats.pairs_needed(compared)
-        floor += (f" With all {compared} compared cells of this leaderboard judged, a verdict needs at least {need} seed "
-                  f"pairs in a cell (2/2^n <= {stats.ALPHA}/{compared}; fewer judged cells need fewer).")
+        floor += (f" With all {compared} compared cells of this leaderboard judged, a verdict needs at least {need} "
+                  f"seed pairs in a cell (2/2^n <= {stats.ALPHA}/{compared}; fewer judged cells need fewer).")
     return (
         f"**Verdicts** ({len(judged)} judged cells): {counts['better']} better, {counts['worse']} worse, "
-        f"{counts['no difference shown']} no difference shown; {counts[f'not judged: n < {stats.MIN_PAIRS}']} not judged "
-        f"(fewer than {stats.MIN_PAIRS} seeds paired with the baseline). Each cell is compared with {what}, seed by seed "
+        f"{counts['no difference shown']} no difference shown; "
+        f"{counts[f'not judged: n < {stats.MIN_PAIRS}']} not judged "
+        f"(fewer than {stats.MIN_PAIRS} seeds paired with the baseline). Each cell is compared with {what}, "
+        "seed by seed "
         "(the shifts of a sweep share seeds, minibatches and initialisation): `Δ` is the mean paired difference with "
         "a 95% Student-t interval, `p` the exact two-sided sign-flip (paired permutation) test of the per-seed "
         "differences, `Holm p` that p adjusted by Holm's method over every judged cell of this leaderboard, so the "
@@ -597,12 +604,14 @@ def rows_markdown(rows: Sequence[Row], *, title: str, header: Mapping[str, str],
         if baseline is None:
             task, algo, preset, mode = group
             out += [f"### {md(task)} · {md(algo)} · preset {md(preset)} · terminal mode {md(mode)} ({metric})", "",
-                    f"| shift | n | mean [95% CI] | IQM | pairs | Δ vs b = 0 [95% CI] | p | Holm p | {p_head} | verdict | raw return |",
+                    "| shift | n | mean [95% CI] | IQM | pairs | Δ vs b = 0 [95% CI] | p | Holm p "
+                    f"| {p_head} | verdict | raw return |",
                     "|---|---|---|---|---|---|---|---|---|---|---|"]
         else:
             task, preset, mode = group
             out += [f"### {md(task)} · preset {md(preset)} · terminal mode {md(mode)} ({metric})", "",
-                    f"| algorithm | shift | n | mean [95% CI] | IQM | pairs | Δ vs {md(baseline)} b = 0 [95% CI] | p | Holm p "
+                    f"| algorithm | shift | n | mean [95% CI] | IQM | pairs | Δ vs {md(baseline)} b = 0 [95% CI] "
+                    "| p | Holm p "
                     f"| {p_head} | verdict | raw return |",
                     "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         d = _decimals([v for r in grp for v in r.mean])
@@ -643,9 +652,9 @@ def aggregates_markdown(aggs: Sequence[Aggregate], baseline: str | None) -> list
            "scores, 1 for MiniGrid returns; lower is better); "
            + ("`P(>0)`: probability of improvement over b = 0, averaged over tasks." if baseline is None else
               f"`P(>base)`: probability of improvement over {md(baseline)} b = 0, averaged over tasks.")
-           + " Descriptive: the verdicts are per cell, below. These are rliable's percentile-bootstrap intervals, which "
-           "are too narrow with few runs per task (one task: 73% coverage measured at 3 runs, 82% at 5, 90% at 10; "
-           "tests/test_stats_calibration.py). Performance profiles: profiles.png.", ""]
+           + " Descriptive: the verdicts are per cell, below. These are rliable's percentile-bootstrap intervals, "
+           "which are too narrow with few runs per task (one task: 73% coverage measured at 3 runs, 82% at 5, 90% "
+           "at 10; tests/test_stats_calibration.py). Performance profiles: profiles.png.", ""]
     by_scale: dict[str, list[Aggregate]] = defaultdict(list)
     for a in aggs:
         by_scale[a.scale].append(a)
@@ -656,7 +665,8 @@ def aggregates_markdown(aggs: Sequence[Aggregate], baseline: str | None) -> list
                 f"| optimality gap | {'P(>0)' if baseline is None else 'P(>base)'} |",
                 "|---|---|---|---|---|---|---|---|---|---|"]
         for a in grp:
-            out.append(f"| {md(a.algorithm)} | {md(a.preset)} | {md(a.terminal_mode)} | {md(a.shift)} | {len(a.tasks)} | "
+            out.append(f"| {md(a.algorithm)} | {md(a.preset)} | {md(a.terminal_mode)} | {md(a.shift)} "
+                       f"| {len(a.tasks)} | "
                        f"{' '.join(map(str, a.runs))} | {_fmt_ci(a.iqm, d)} | {_fmt_ci(a.mean, d)} | "
                        f"{_fmt_ci(a.gap, d)} | {_fmt_ci(a.p_improve, 2)} |")
         out.append("")
@@ -708,19 +718,22 @@ def write_leaderboard(
         raise LeaderboardError(f"{out_dir}: not a folder (--out names the folder to write the leaderboard in)")
     check_writable(out_dir, "leaderboard folder")  # a read-only or full disk: one line before any file is replaced
     aggs = build_aggregates(rows, reps=reps, baseline=baseline)
-    commits = sorted({(r.code.commit or "unknown")[:12] + ("+dirty" if r.code.dirty else "") for r in records if r.code})
+    commits = sorted({(r.code.commit or "unknown")[:12] + ("+dirty" if r.code.dirty else "")
+                      for r in records if r.code})
     seeds = sorted({r.seed for r in records})
     cv = code_version()
     header = {
         "command": f"`{command or shlex.join(['offshift', *sys.argv[1:]])}`",
         "metric": METRIC_TEXT[metric],
-        "made by offshift": f"{cv.version} at commit {(cv.commit or 'unknown')[:12]}{' (dirty tree)' if cv.dirty else ''}",
+        "made by offshift": (f"{cv.version} at commit {(cv.commit or 'unknown')[:12]}"
+                             f"{' (dirty tree)' if cv.dirty else ''}"),
         "runs' code": ", ".join(commits) or "unknown",
         "runs' commands": "; ".join(sorted({f"`{r.command}`" for r in records if r.command})[:5]) or "unknown",
         "seeds": " ".join(map(str, seeds)),
         "date": now_iso(),
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, python {platform.python_version()}",
-        "records": f"{len(records)} read, {len(records) - len(skipped)} completed, {len(skipped)} left out (failed/interrupted/running)",
+        "records": (f"{len(records)} read, {len(records) - len(skipped)} completed, {len(skipped)} left out "
+                    "(failed/interrupted/running)"),
     }
     write_text_atomic(out_dir / "leaderboard.csv", rows_csv(rows))
     write_text_atomic(out_dir / "aggregates.csv", _csv(AGG_FIELDS, (a.as_csv() for a in aggs)))
@@ -761,7 +774,7 @@ def shift_colours(labels: Iterable[str]) -> dict[str, object]:
     pos = sorted({v for v in vals.values() if v is not None and v > 0})
     def shade(cmap: str, i: int, n: int) -> object:
         return matplotlib.colormaps[cmap](0.45 + 0.5 * (i / (n - 1) if n > 1 else 0.5))
-    by_value = {0.0: (0.0, 0.0, 0.0, 1.0)}
+    by_value: dict[float, object] = {0.0: (0.0, 0.0, 0.0, 1.0)}
     by_value.update({v: shade("Blues", i, len(neg)) for i, v in enumerate(neg)})
     by_value.update({v: shade("Reds", i, len(pos)) for i, v in enumerate(pos)})
     others = ["#7b3294", "#1b7837", "#8c510a", "#5e3c99"]
@@ -785,7 +798,8 @@ def line_colours(pairs: Iterable[tuple[str, str]], baseline: str | None,
     pairs = sorted(set(pairs))
     algos = sorted({a for a, _ in pairs}, key=lambda a: (a != baseline, a))
     if baseline is not None and len(algos) == len(pairs):
-        col = {a: ("black" if a == baseline else _ALGO_PALETTE[(i - 1) % len(_ALGO_PALETTE)]) for i, a in enumerate(algos)}
+        col = {a: ("black" if a == baseline else _ALGO_PALETTE[(i - 1) % len(_ALGO_PALETTE)])
+               for i, a in enumerate(algos)}
         return {(a, sh): col[a] for a, sh in pairs}
     return {(a, sh): shift_cols[sh] for a, sh in pairs}
 
@@ -810,7 +824,8 @@ def plot_intervals(rows: Sequence[Row], path: Path, *, baseline: str | None = No
     nrows = math.ceil(len(tasks) / cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(6.2 * cols, 3.9 * nrows), squeeze=False)
     lines_all = sorted({(r.key.algorithm, r.key.preset, r.key.terminal_mode) for r in rows})
-    style = {ln: (_MARKERS[i % len(_MARKERS)], _STYLES[(i // len(_MARKERS)) % len(_STYLES)]) for i, ln in enumerate(lines_all)}
+    style = {ln: (_MARKERS[i % len(_MARKERS)], _STYLES[(i // len(_MARKERS)) % len(_STYLES)])
+             for i, ln in enumerate(lines_all)}
     greys = ["#222222", "#888888", "#1b7837", "#8c510a", "#5aae61", "#bf812d"]  # no blue or red: those are shifts
     algo_col = line_colours([(r.key.algorithm, r.key.shift) for r in rows], baseline, colours)
     legend_labels: set[str] = set()
@@ -818,17 +833,18 @@ def plot_intervals(rows: Sequence[Row], path: Path, *, baseline: str | None = No
         trows = [r for r in rows if r.key.task == task]
         if baseline is None:
             cats = _shift_order(r.key.shift for r in trows)
-            xof = lambda r: cats.index(r.key.shift)  # noqa: E731
+            xof = lambda r, cats=cats: cats.index(r.key.shift)  # noqa: E731
             ticklabels = cats
         else:
             pairs = sorted({(r.key.algorithm, r.key.shift) for r in trows},
                            key=lambda p: (p[0] != baseline, p[0], _sort_key(RowKey("", "", "", "", p[1]))))
-            xof = lambda r: pairs.index((r.key.algorithm, r.key.shift))  # noqa: E731
+            xof = lambda r, pairs=pairs: pairs.index((r.key.algorithm, r.key.shift))  # noqa: E731
             ticklabels = [f"{a}\n{s}" for a, s in pairs]
         panel_lines = sorted({(r.key.algorithm, r.key.preset, r.key.terminal_mode) for r in trows})
         for i, ln in enumerate(panel_lines):
             lrows = sorted([r for r in trows if (r.key.algorithm, r.key.preset, r.key.terminal_mode) == ln], key=xof)
-            xs = np.array([xof(r) for r in lrows], dtype=float) + (0.07 * (i - (len(panel_lines) - 1) / 2) if baseline is None else 0.0)
+            xs = (np.array([xof(r) for r in lrows], dtype=float)
+                  + (0.07 * (i - (len(panel_lines) - 1) / 2) if baseline is None else 0.0))
             m = np.array([r.mean[0] for r in lrows])
             lo = np.array([r.mean[1] if math.isfinite(r.mean[1]) else r.mean[0] for r in lrows])
             hi = np.array([r.mean[2] if math.isfinite(r.mean[2]) else r.mean[0] for r in lrows])
@@ -886,7 +902,8 @@ def plot_aggregates(aggs: Sequence[Aggregate], path: Path, *, baseline: str | No
         for a in aggs:
             groups[(a.scale, "", a.preset, a.terminal_mode)].append(a)
         label = lambda a: _tex(f"{a.algorithm} {a.shift}")  # noqa: E731
-    metrics = [("IQM", lambda a: a.iqm), ("mean", lambda a: a.mean), ("optimality gap (lower is better)", lambda a: a.gap),
+    metrics = [("IQM", lambda a: a.iqm), ("mean", lambda a: a.mean),
+               ("optimality gap (lower is better)", lambda a: a.gap),
                ("P(>0)" if baseline is None else f"P(>{baseline} b = 0)", lambda a: a.p_improve)]
     n = len(groups)
     ratios = [0.28 * len(g) + 1.3 for g in groups.values()]
@@ -894,7 +911,8 @@ def plot_aggregates(aggs: Sequence[Aggregate], path: Path, *, baseline: str | No
     fig, axes = plt.subplots(n, 4, figsize=(13, height), squeeze=False, gridspec_kw={"height_ratios": ratios})
     for r, (gkey, grp) in enumerate(groups.items()):
         if baseline is None:
-            grp = sorted(grp, key=lambda a: (math.inf if shift_value(a.shift) is None else shift_value(a.shift), a.shift))
+            grp = sorted(grp, key=lambda a: (math.inf if shift_value(a.shift) is None else shift_value(a.shift),
+                                             a.shift))
         else:
             grp = sorted(grp, key=lambda a: (a.algorithm != baseline, a.algorithm, a.shift))
         y = np.arange(len(grp))[::-1]
@@ -908,8 +926,8 @@ def plot_aggregates(aggs: Sequence[Aggregate], path: Path, *, baseline: str | No
                 if t is None:
                     continue
                 drawn += 1
-                ax.errorbar([t[0]], [yi], xerr=[[t[0] - t[1]], [t[2] - t[0]]], fmt="o", color=lcol[(a.algorithm, a.shift)],
-                            capsize=3, ms=5)
+                ax.errorbar([t[0]], [yi], xerr=[[t[0] - t[1]], [t[2] - t[0]]], fmt="o",
+                            color=lcol[(a.algorithm, a.shift)], capsize=3, ms=5)
             if c == 2 and not drawn:
                 ax.text(0.5, 0.5, "not defined on this scale\n(no expert score)", ha="center", va="center",
                         transform=ax.transAxes, color="grey")
@@ -951,13 +969,15 @@ def plot_profiles(aggs: Sequence[Aggregate], path: Path, *, baseline: str | None
         taus = np.linspace(lo_v - pad, hi_v + pad, 101)
         ax.ticklabel_format(axis="x", useOffset=False)
         if baseline is None:
-            grp = sorted(grp, key=lambda a: (math.inf if shift_value(a.shift) is None else shift_value(a.shift), a.shift))
+            grp = sorted(grp, key=lambda a: (math.inf if shift_value(a.shift) is None else shift_value(a.shift),
+                                             a.shift))
         else:
             grp = sorted(grp, key=lambda a: (a.algorithm != baseline, a.algorithm, a.shift))
         for a in grp:
             prof, lo, hi = stats.performance_profile(list(a.strata), taus, reps=500)
             c = lcol[(a.algorithm, a.shift)]
-            ax.plot(taus, prof, color=c, label=_tex(a.shift if baseline is None else f"{a.algorithm} {a.shift}"), lw=1.4)
+            ax.plot(taus, prof, color=c, label=_tex(a.shift if baseline is None else f"{a.algorithm} {a.shift}"),
+                    lw=1.4)
             ax.fill_between(taus, lo, hi, color=c, alpha=0.12, lw=0)
         scale, algo, preset, mode = gkey
         ntasks = max(len(a.tasks) for a in grp)
@@ -992,7 +1012,8 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
     or per algorithm and shift when algorithms are compared against ``baseline`` (line style per
     algorithm). Bands: 95% Student-t intervals over seeds, as in the tables."""
     plt = _plt()
-    by_group: dict[tuple[str, ...], dict[tuple[str, str], list[list[tuple[int, float]]]]] = defaultdict(lambda: defaultdict(list))
+    by_group: dict[tuple[str, ...], dict[tuple[str, str], list[list[tuple[int, float]]]]] = defaultdict(
+        lambda: defaultdict(list))
     online: dict[tuple[str, ...], bool] = {}
     scale_of: dict[tuple[str, ...], str] = {}
     variants = variant_fields(records)
@@ -1052,9 +1073,9 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
     _save_fig(fig, path)
 
 
-def _score_of_point(p: object, rec: RunRecord) -> float:
+def _score_of_point(p: EvalPoint, rec: RunRecord) -> float:
     """A curve point's score, recomputed from its raw mean return like the tables'."""
-    raw = float(getattr(p, "mean_return"))
+    raw = float(p.mean_return)
     refs = rec.references
     if refs and refs.get("min_score") is not None and refs.get("max_score") is not None:
         lo, hi = float(refs["min_score"]), float(refs["max_score"])
@@ -1082,7 +1103,8 @@ def read_reference(ref_dir: str | Path) -> tuple[dict[RowKey, dict[str, str]], s
     except FileNotFoundError:
         raise LeaderboardError(f"{path}: no reference leaderboard (expected a leaderboard.csv)") from None
     reader = csv.DictReader(io.StringIO(text))
-    missing = [f for f in ("task", "algorithm", "preset", "terminal_mode", "shift", "mean", "mean_lo", "mean_hi") if f not in (reader.fieldnames or [])]
+    missing = [f for f in ("task", "algorithm", "preset", "terminal_mode", "shift", "mean", "mean_lo", "mean_hi")
+               if f not in (reader.fieldnames or [])]
     if missing:
         raise LeaderboardError(f"{path}: field '{missing[0]}' missing from the header")
     out = {}
@@ -1098,7 +1120,8 @@ def read_reference(ref_dir: str | Path) -> tuple[dict[RowKey, dict[str, str]], s
         metrics.add(line.get("score_from") or "eval")
         out[RowKey(line["task"], line["algorithm"], line["preset"], line["terminal_mode"], line["shift"])] = line
     if len(metrics) > 1 or not metrics <= set(METRICS):
-        raise LeaderboardError(f"{path}: field score_from must be one of {METRICS} and the same on every line, got {sorted(metrics)}")
+        raise LeaderboardError(f"{path}: field score_from must be one of {METRICS} and the same on every line, "
+                               f"got {sorted(metrics)}")
     return out, (metrics.pop() if metrics else "eval")
 
 

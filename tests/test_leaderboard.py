@@ -66,7 +66,8 @@ def test_duplicate_seed_is_an_error():
 def test_verdicts_are_paired_exact_and_holm_adjusted():
     rng = np.random.default_rng(0)
     base = rng.normal(50, 20, size=8)  # seed effects far larger than the shift's effect
-    recs = sweep({0.0: list(base), 8.0: list(base + 1.0), -8.0: list(base - 1.0), 1.0: list(base + np.array([0.5, -0.4] * 4))})
+    recs = sweep({0.0: list(base), 8.0: list(base + 1.0), -8.0: list(base - 1.0),
+                  1.0: list(base + np.array([0.5, -0.4] * 4))})
     rows, _ = build_rows(recs)
     by = {r.key.shift: r for r in rows}
     # every pair moves by exactly +1 (-1): p = 2/2^8 = 0.0078 each, Holm over 3 cells -> 0.0234 <= 0.05
@@ -96,11 +97,13 @@ def test_write_leaderboard_files(tmp_path):
     assert "sign-flip" in md and "Holm" in md and "**metric**: eval" in md
     for name in ("intervals.png", "curves.png", "aggregates.png", "profiles.png"):
         assert (tmp_path / "lb" / name).stat().st_size > 1000, name
-    table = list(csv.DictReader(open(tmp_path / "lb" / "leaderboard.csv")))
+    with open(tmp_path / "lb" / "leaderboard.csv") as f:
+        table = list(csv.DictReader(f))
     assert [r["shift"] for r in table] == ["-8", "0", "+8"]  # sorted by shift value
     assert [r["verdict"] for r in table] == ["worse", "baseline", "better"]
     assert len(rows) == 3
-    agg = list(csv.DictReader(open(tmp_path / "lb" / "aggregates.csv")))
+    with open(tmp_path / "lb" / "aggregates.csv") as f:
+        agg = list(csv.DictReader(f))
     assert [a["shift"] for a in agg] == ["-8", "0", "+8"] and agg[0]["runs"] == "8"
 
 
@@ -190,9 +193,12 @@ def test_metric_train_scores_the_last_tenth_of_training(tmp_path):
     write_leaderboard(recs, tmp_path / "lb", title="t", metric="train", reps=100)
     md = (tmp_path / "lb" / "leaderboard.md").read_text()
     assert "**metric**: train -- the mean raw return of the training episodes that ended in the last 10%" in md
-    assert list(csv.DictReader(open(tmp_path / "lb" / "leaderboard.csv")))[0]["score_from"] == "train"
-    none_late = rec(0.0, 5, 1.0, kind="online", env_steps=1000, train=[TrainEpisode(step=500, episode_return=1.0, length=5)])
-    with pytest.raises(LeaderboardError, match=r"x\.json: no training episode ended in the last 10% .*after step 900 of 1000"):
+    with open(tmp_path / "lb" / "leaderboard.csv") as f:
+        assert list(csv.DictReader(f))[0]["score_from"] == "train"
+    none_late = rec(0.0, 5, 1.0, kind="online", env_steps=1000,
+                    train=[TrainEpisode(step=500, episode_return=1.0, length=5)])
+    with pytest.raises(LeaderboardError,
+                       match=r"x\.json: no training episode ended in the last 10% .*after step 900 of 1000"):
         build_rows([none_late], metric="train", sources=["x.json"])
     with pytest.raises(LeaderboardError, match="needs training episodes"):
         build_rows([rec(0.0, 0, 1.0)], metric="train")
@@ -248,7 +254,8 @@ def test_cli_check_fails_when_there_is_nothing_to_compare(tmp_path, capsys, case
     capsys.readouterr()
     assert main(["check", str(res), "--against", str(tmp_path / "lb")]) == 1
     err = capsys.readouterr().err
-    expect = {"empty": "no run records", "all-failed": "all 6 run records are failed", "disjoint": "matches one of the 2",
+    expect = {"empty": "no run records", "all-failed": "all 6 run records are failed",
+              "disjoint": "matches one of the 2",
               "missing": "MISSING"}[case]
     assert expect in err, err
     if case == "missing":
@@ -297,7 +304,8 @@ def test_cli_check_malformed_reference_is_one_line(tmp_path, capsys):
     folder = save_all(tmp_path / "r", [rec(0.0, 0, 1.0), rec(0.0, 1, 2.0)])
     write_leaderboard([rec(0.0, 0, 1.0), rec(0.0, 1, 2.0)], tmp_path / "ref", title="ref", reps=100, plots=False)
     csv_path = tmp_path / "ref" / "leaderboard.csv"
-    rows = list(csv.reader(open(csv_path)))
+    with open(csv_path) as f:
+        rows = list(csv.reader(f))
     rows[1][rows[0].index("mean_lo")] = "oops"
     with open(csv_path, "w", newline="") as f:
         csv.writer(f, lineterminator="\n").writerows(rows)
@@ -333,7 +341,8 @@ def test_baseline_algorithm_compares_across_algorithms(tmp_path):
     write_leaderboard(recs, tmp_path / "lb", title="t", command="c", reps=300, baseline="td3")
     md = (tmp_path / "lb" / "leaderboard.md").read_text()
     assert "| algorithm | shift |" in md and "Better than td3 (b = 0) (Holm p <= 0.05): rrs +0.5." in md
-    table = list(csv.DictReader(open(tmp_path / "lb" / "leaderboard.csv")))
+    with open(tmp_path / "lb" / "leaderboard.csv") as f:
+        table = list(csv.DictReader(f))
     assert {r["compared_with"] for r in table} == {"td3 b=0"}
 
 
