@@ -58,7 +58,8 @@ class EpisodeLists:
         self.TR: list[np.ndarray] = []
         self.meta: list[dict[str, Any]] = []
 
-    def add(self, o: np.ndarray, a: np.ndarray, r: np.ndarray, te: np.ndarray, tr: np.ndarray, meta: dict[str, Any]) -> None:
+    def add(self, o: np.ndarray, a: np.ndarray, r: np.ndarray, te: np.ndarray, tr: np.ndarray,
+            meta: dict[str, Any]) -> None:
         self.O.append(o)
         self.A.append(a)
         self.R.append(r)

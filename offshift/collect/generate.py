@@ -45,7 +45,8 @@ def check_checksum(card: DatasetCard, data: Transitions) -> str:
         here = ", ".join(f"{k} {v}" for k, v in versions().items())
         made = ", ".join(f"{k} {v}" for k, v in dict(card.generated_with).items()) or "unknown versions"
         raise DatasetError(
-            f"{card.path}: {'extracted' if card.source == 'replay' else 'generated'} data has checksum {got} but the card expects {card.checksum} "
+            f"{card.path}: {'extracted' if card.source == 'replay' else 'generated'} data has checksum {got} but the "
+            f"card expects {card.checksum} "
             f"(card made with {made}; here {here}); nothing was written"
         )
     return got

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,8 +75,10 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not an offshift checkpoint (format {CHECKPOINT_FORMAT})")
     buf, col, trainer = state.get("buffer"), state.get("collector"), state.get("trainer")
-    if not isinstance(col, dict) or not isinstance(buf, dict) or not isinstance(buf.get("data"), dict):
-        raise CheckpointError(f"{path}: no replay buffer with data and no collector state (not an `offshift online` run)")
+    if (not isinstance(col, dict) or not isinstance(trainer, dict) or not isinstance(buf, dict)
+            or not isinstance(buf.get("data"), dict)):
+        raise CheckpointError(f"{path}: no replay buffer with data, or no collector or trainer state "
+                              "(not an `offshift online` run)")
 
     # -- the run's record: env, seed and the reward relabel to undo ---------------------------
     run_dir = path.parent.parent
@@ -93,7 +96,8 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
         raise DatasetError(f"{path}: no run record of this checkpoint in {run_dir / 'records'} "
                            "(it holds the run's reward shifts, needed to recover the raw rewards)")
     if record.get("env_id") != card.env_id:
-        raise DatasetError(f"{where}: field 'env_id' is {card.env_id} but the run at {path} trained on {record.get('env_id')}")
+        raise DatasetError(f"{where}: field 'env_id' is {card.env_id} but the run at {path} trained on "
+                           f"{record.get('env_id')}")
     shifts = [float(b) for b in record.get("shifts") or ()]
     scale, mode = float(record.get("scale", 1.0)), record.get("terminal_mode", "plain")
     if mode != "plain":
@@ -104,7 +108,8 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
     size, pos, steps = int(buf["size"]), int(buf["pos"]), int(col["steps"])
     rewards_cols = data["rewards"]
     if rewards_cols.ndim != 2 or rewards_cols.shape[1] != len(shifts) or not shifts:
-        raise DatasetError(f"{path}: buffer has {rewards_cols.shape[1:]} reward columns, the run record {len(shifts)} shifts")
+        raise DatasetError(f"{path}: buffer has {rewards_cols.shape[1:]} reward columns, the run record "
+                           f"{len(shifts)} shifts")
     if steps < size or (steps > size and pos >= size):
         raise DatasetError(f"{path}: buffer of {size} rows at position {pos} cannot come from {steps} collector steps")
     order = np.arange(size) if steps == size else np.r_[pos:size, 0:pos]
@@ -178,13 +183,17 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
         env_spec = env.spec.to_json() if env.spec is not None else None
     finally:
         env.close()
+    from gymnasium import spaces
+
+    if not isinstance(obs_space, spaces.Box):
+        raise DatasetError(f"{where}: {card.env_id} observations are {obs_space}; a replay dataset needs a Box")
     if tuple(obs_space.shape) != tuple(data["observations"].shape[1:]):
         raise DatasetError(f"{where}: {card.env_id} observations are {obs_space.shape}, the buffer's "
                            f"{data['observations'].shape[1:]}")
-    arrays = flatten_episodes(eps.O, eps.A, eps.R, eps.TE, eps.TR)
+    # Any, not np.ndarray: mypy checks validated(**arrays) against its allow_nonfinite too
+    arrays: dict[str, Any] = flatten_episodes(eps.O, eps.A, eps.R, eps.TE, eps.TR)
     if act_space.dtype is not None and not np.issubdtype(arrays["actions"].dtype, np.integer):
         arrays["actions"] = arrays["actions"].astype(act_space.dtype)
-    from gymnasium import spaces
 
     f32 = np.dtype(np.float32)
     stored_obs_space = spaces.Box(obs_space.low.astype(f32), obs_space.high.astype(f32), dtype=f32)

@@ -29,7 +29,8 @@ Walker2d and HalfCheetah, so BCQ's "imperfect" is ``action_noise = 0.3, random_a
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -89,6 +90,7 @@ def _rollout(card: DatasetCard, env: Any, part: Segment, index: int, out: Episod
         ep_seed = int(reset_rng.integers(0, 2**31 - 1))
         obs, _ = env.reset(seed=ep_seed)
         o, a_list, r, te, tr = [obs], [], [], [], []
+        a: Any  # an int (Discrete) or an array (Box)
         while True:
             # BCQ's order (module docstring): the coin first; a random action gets no Gaussian noise.
             if p_random > 0 and random_rng.random() < p_random:
@@ -142,12 +144,15 @@ def rollout_transitions(card: DatasetCard, *, progress: bool = True) -> Transiti
     try:
         env = gym.make(card.env_id)
     except Exception as exc:
-        raise ConfigError(f"{card.path}: field 'env_id': cannot make '{card.env_id}' ({type(exc).__name__}: {exc})") from None
+        raise ConfigError(f"{card.path}: field 'env_id': cannot make '{card.env_id}' "
+                          f"({type(exc).__name__}: {exc})") from None
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(obs_space, spaces.Box):
-        raise ConfigError(f"{card.path}: {card.env_id} has a {type(obs_space).__name__} observation space; cards need a Box")
+        raise ConfigError(f"{card.path}: {card.env_id} has a {type(obs_space).__name__} observation space; "
+                          "cards need a Box")
     if not isinstance(act_space, (spaces.Box, spaces.Discrete)):
-        raise ConfigError(f"{card.path}: {card.env_id} has a {type(act_space).__name__} action space; cards need Box or Discrete")
+        raise ConfigError(f"{card.path}: {card.env_id} has a {type(act_space).__name__} action space; cards "
+                          "need Box or Discrete")
     obs_dtype = np.dtype(card.observation_dtype)
     parts = card.parts
     eps = EpisodeLists()
@@ -159,15 +164,19 @@ def rollout_transitions(card: DatasetCard, *, progress: bool = True) -> Transiti
             seg_rows.append({**_part_dict(part), "start": start_row, "episodes": len(eps.R) - start_ep})
     env_spec = env.spec.to_json() if env.spec is not None else None
     env.close()
-    arrays = flatten_episodes(eps.O, eps.A, eps.R, eps.TE, eps.TR)
+    # Any, not np.ndarray: mypy checks validated(**arrays) against its allow_nonfinite too
+    arrays: dict[str, Any] = flatten_episodes(eps.O, eps.A, eps.R, eps.TE, eps.TR)
     stored_obs_space = spaces.Box(obs_space.low.astype(obs_dtype), obs_space.high.astype(obs_dtype), dtype=obs_dtype)
     step: dict[str, Any] = {"op": "generate", "card": card.name, "env_id": card.env_id}
     if card.segments:
         step["segments"] = [_part_dict(p) for p in parts]
-        label = "; ".join(f"{p.policy} (noise {p.action_noise:g}, random {p.random_action_prob:g}, {p.transitions})" for p in parts)
+        label = "; ".join(f"{p.policy} (noise {p.action_noise:g}, random {p.random_action_prob:g}, "
+                          f"{p.transitions})" for p in parts)
     else:
-        step.update(policy=card.policy, action_noise=float(card.action_noise), random_action_prob=float(card.random_action_prob))
-        label = f"policy={card.policy}, action_noise={card.action_noise:g}, random_action_prob={card.random_action_prob:g}"
+        step.update(policy=card.policy, action_noise=float(card.action_noise),
+                    random_action_prob=float(card.random_action_prob))
+        label = (f"policy={card.policy}, action_noise={card.action_noise:g}, "
+                 f"random_action_prob={card.random_action_prob:g}")
     step.update(seed=card.seed, transitions=card.transitions, offshift_version=__version__, **versions())
     attrs: dict[str, Any] = {
         "episodes": eps.meta,

@@ -46,9 +46,10 @@ import json
 import math
 import os
 import shlex
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from offshift.atomic import atomic_path
 from offshift.collect.common import versions
@@ -171,7 +172,8 @@ def pick_policies(run_dir: str | os.PathLike[str], *, expert_step: int | None = 
         lo, hi = (f * expert.mean_return for f in MEDIUM_BAND)
         band = [r for r in earlier if lo <= r["mean_return"] <= hi]
         target = MEDIUM_FALLBACK * expert.mean_return
-        medium_step = (band[0] if band else min(earlier, key=lambda r: (abs(r["mean_return"] - target), r["step"])))["step"]
+        closest = band[0] if band else min(earlier, key=lambda r: (abs(r["mean_return"] - target), r["step"]))
+        medium_step = closest["step"]
     medium = pick(medium_step, "medium")
     if medium.step >= expert.step:
         raise ConfigError(f"medium step {medium.step} must come before expert step {expert.step}")
@@ -217,7 +219,8 @@ def _policy_info(pick: Pick, command: str, seed: int, checkpoint_ref: str, notes
             "return_std": None if pick.return_std is None else round(pick.return_std, 3),
             "eval_episodes": pick.eval_episodes,
             "normalized_score": None if pick.normalized_score is None else round(pick.normalized_score, 3),
-            "checkpoint": checkpoint_ref, "wall_time_s": None if pick.wall_time_s is None else round(pick.wall_time_s, 1),
+            "checkpoint": checkpoint_ref,
+            "wall_time_s": None if pick.wall_time_s is None else round(pick.wall_time_s, 1),
             "notes": notes or None}
 
 
@@ -261,18 +264,22 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
                 f"# Written by: offshift datasets suite (offshift/collect/suite.py) from the TD3 run {run_as}",
                 *_table({"dataset_id": f"offshift/{card}{suffix}-v0", "env_id": env_id})]
 
+    def common(card: str, suffix: str, shipped: bool) -> list[str]:
+        return _table({"seed": 0, "observation_dtype": "float32", "reward_dtype": "float32", **refs,
+                       "shipped": f"data/{card}{suffix}.hdf5" if shipped else None})
+
     for size in (full, small):
         is_small = size == small
         suffix = size_suffix(small) if is_small else ""
-        shipped = (lambda c: f"data/{c}{suffix}.hdf5") if (is_small and ship) else (lambda c: None)
-        common = lambda c: _table({"seed": 0, "observation_dtype": "float32", "reward_dtype": "float32", **refs,
-                                   "shipped": shipped(c)})
+        shipped = is_small and ship
         # single-policy cards
         for kind, actor, noise, rprob, what in (
             ("medium", "medium", BEHAVIOUR_NOISE, 0.0,
-             f"the medium TD3 actor (return {ret['medium']}, step {medium.step:,}) with Gaussian action noise {BEHAVIOUR_NOISE}"),
+             f"the medium TD3 actor (return {ret['medium']}, step {medium.step:,}) with Gaussian action noise "
+             f"{BEHAVIOUR_NOISE}"),
             ("expert", "expert", BEHAVIOUR_NOISE, 0.0,
-             f"the expert TD3 actor (return {ret['expert']}, step {expert.step:,}) with Gaussian action noise {BEHAVIOUR_NOISE}"),
+             f"the expert TD3 actor (return {ret['expert']}, step {expert.step:,}) with Gaussian action noise "
+             f"{BEHAVIOUR_NOISE}"),
             ("imitate", "expert", 0.0, 0.0,
              f"the expert TD3 actor (return {ret['expert']}) acting without noise (BCQ's imitation setting)"),
             ("imperfect", "expert", IMPERFECT[0], IMPERFECT[1],
@@ -283,7 +290,7 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
             lines = head(card, suffix)
             lines += _table({"policy": pol[actor], "action_noise": noise, "random_action_prob": rprob,
                              "transitions": size})
-            lines += common(card)
+            lines += common(card, suffix, shipped)
             lines.append(f"description = {_toml(f'{size:,} transitions of {what} on {env_id}')}")
             lines += ["", "[policy_info]", *_table(info[actor])]
             cards.append(CardText(card + suffix, lines))
@@ -291,8 +298,10 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
         card = f"{name}-medium-expert"
         lines = head(card, suffix)
         half = size // 2 if is_small else size
-        lines += common(card)
-        lines.append(f"description = {_toml(f'{2 * half:,} transitions on {env_id}: {half:,} generated as the medium card, then {half:,} as the expert card (D4RL medium-expert)')}")
+        lines += common(card, suffix, shipped)
+        description = (f"{2 * half:,} transitions on {env_id}: {half:,} generated as the medium card, then {half:,} "
+                       "as the expert card (D4RL medium-expert)")
+        lines.append(f"description = {_toml(description)}")
         for actor in ("medium", "expert"):
             lines += ["", "[[segments]]", *_table({"policy": pol[actor], "action_noise": BEHAVIOUR_NOISE,
                                                     "random_action_prob": 0.0, "transitions": half}),
@@ -302,11 +311,15 @@ def suite_cards(name: str, run_dir: str | os.PathLike[str], medium: Pick, expert
         card = f"{name}-medium-replay"
         lines = head(card, suffix)
         lines += _table({"source": "replay", "run_checkpoint": f"../{ck[medium.step]}", "train_command": command,
-                         "transitions": size if is_small else None, "replay_select": "episodes" if is_small else "first"})
-        lines += common(card)
+                         "transitions": size if is_small else None,
+                         "replay_select": "episodes" if is_small else "first"})
+        lines += common(card, suffix, shipped)
         what = (f"a seeded subset of whole episodes, {size:,} transitions," if is_small else "every transition")
-        lines.append(f"description = {_toml(f'{what} of the replay buffer of TD3 on {env_id} up to the medium policy (step {medium.step:,}; D4RL medium-replay)')}")
-        lines += ["", "[policy_info]", *_table({**info["medium"], "notes": " ".join(filter(None, ["the run whose replay buffer this is, at the medium checkpoint.", notes]))})]
+        description = (f"{what} of the replay buffer of TD3 on {env_id} up to the medium policy "
+                       f"(step {medium.step:,}; D4RL medium-replay)")
+        lines.append(f"description = {_toml(description)}")
+        replay_notes = " ".join(filter(None, ["the run whose replay buffer this is, at the medium checkpoint.", notes]))
+        lines += ["", "[policy_info]", *_table({**info["medium"], "notes": replay_notes})]
         cards.append(CardText(card + suffix, lines))
     return cards
 
@@ -333,8 +346,8 @@ def write_suite(run_dir: str | os.PathLike[str], name: str, *, datasets: str | o
             if p.exists():
                 raise ConfigError(f"{p} already exists; pass --force to replace the suite")
     (folder / "policies").mkdir(parents=True, exist_ok=True)
-    for kind, p in (("medium", medium), ("expert", expert)):
-        export_actor(p.checkpoint, folder / "policies" / f"{name}-{kind}.npz", force=True)
+    for kind, pick in (("medium", medium), ("expert", expert)):
+        export_actor(pick.checkpoint, folder / "policies" / f"{name}-{kind}.npz", force=True)
     tail_versions = ["", "[generated_with]", *_table(versions())]
     for c, path in zip(cards, targets):
         lines = list(c.body)
@@ -345,8 +358,11 @@ def write_suite(run_dir: str | os.PathLike[str], name: str, *, datasets: str | o
             draft.write_text("\n".join(lines) + "\n")
             try:
                 card = load_card(draft)
-                data = generate(card, progress=False, checkpoint=None if card.source != "replay"
-                                else run_dir / "checkpoints" / Path(card.run_checkpoint).name)
+                checkpoint = None
+                if card.source == "replay":
+                    assert card.run_checkpoint is not None  # load_card requires it of a replay card
+                    checkpoint = run_dir / "checkpoints" / Path(card.run_checkpoint).name
+                data = generate(card, progress=False, checkpoint=checkpoint)
             finally:
                 draft.unlink(missing_ok=True)
             checksum = data.checksum()
