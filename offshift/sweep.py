@@ -47,18 +47,19 @@ import socket
 import sys
 import time
 import traceback
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 from offshift.atomic import write_json_atomic, write_text_atomic
 from offshift.errors import ConfigError, OffshiftError
 from offshift.records import config_hash
 
-try:  # Python 3.11+
+if sys.version_info >= (3, 11):
     import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib  # type: ignore[no-redef]
+else:  # pragma: no cover
+    import tomli as tomllib
 
 KINDS = ("offline", "online")
 BUDGET_FIELDS = ("steps", "eval_every", "eval_episodes", "checkpoint_every")
@@ -160,7 +161,8 @@ class SweepSpec:
             raise ConfigError(f"gamma must be a number in (0, 1), got {self.gamma!r}")
         for name, value in self.budget.items():
             if not count(value, 1 if name in ("steps", "eval_episodes") else 0):
-                raise ConfigError(f"budget.{name} must be an integer >= {1 if name in ('steps', 'eval_episodes') else 0}, "
+                raise ConfigError(f"budget.{name} must be an integer >= "
+                                  f"{1 if name in ('steps', 'eval_episodes') else 0}, "
                                   f"got {value!r}")
         if not all(isinstance(v, Mapping) for v in self.overrides.values()):
             raise ConfigError("overrides must hold one table per algorithm, e.g. [overrides.bcq] batch_size = 100")
@@ -198,7 +200,8 @@ def load_spec(path: str | os.PathLike[str], *, max_runs: int | None = None) -> S
     except IsADirectoryError:
         raise ConfigError(f"{path}: is a folder, not a sweep spec (a TOML file)") from None
     except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason}); a sweep spec is a TOML file") from None
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason}); a sweep "
+                          "spec is a TOML file") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the sweep spec ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
@@ -588,7 +591,8 @@ def run_job(job: Job | Mapping[str, Any], results: str, threads: int = 1, comman
         return {"job": job.key, "status": "busy"}
     try:
         entries = [_index_entry(index / f"{k}.idx") for k in job.run_keys]
-        if all(e is not None and e.get("status") == "completed" and _record_done(Path(results), e, {}) for e in entries):
+        if all(e is not None and e.get("status") == "completed" and _record_done(Path(results), e, {})
+               for e in entries):
             return {"job": job.key, "status": "elsewhere"}  # finished by another sweep meanwhile
         try:
             records = _train(job, out, command, allow_reshift=job.allow_reshift)
@@ -721,7 +725,8 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
 
 
 def run_ray(jobs: Sequence[Job], results: str, *, address: str | None = None, threads: int = 1,
-            command: str | None = None, on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+            command: str | None = None,
+            on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Run jobs as Ray tasks (``num_cpus=threads`` each) on a running cluster or a local instance.
 
     Every worker must see ``results`` as a shared filesystem path (the records are files).
@@ -769,7 +774,8 @@ def progress_line(name: str, result: Mapping[str, Any], counts: Mapping[str, int
     finished = sum(counts.values())
     eta = f", ETA {_duration(elapsed / finished * (total - finished))}" if 0 < finished < total else ""
     status = result.get("status", "failed")
-    return (f"sweep {name}: job {result.get('job')} {status} [{finished}/{total} jobs: {counts.get('completed', 0)} done, "
+    return (f"sweep {name}: job {result.get('job')} {status} [{finished}/{total} jobs: "
+            f"{counts.get('completed', 0)} done, "
             f"{counts.get('failed', 0)} failed, {counts.get('busy', 0) + counts.get('elsewhere', 0)} held elsewhere; "
             f"elapsed {_duration(elapsed)}{eta}]")
 
@@ -808,7 +814,8 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
     from tqdm.auto import tqdm
 
     counts = {"completed": 0, "failed": 0, "busy": 0, "elsewhere": 0}
-    bar = tqdm(total=len(jobs), unit="job", desc=f"sweep {spec.name}", disable=(not progress) if progress is not None else None)
+    bar = tqdm(total=len(jobs), unit="job", desc=f"sweep {spec.name}",
+               disable=(not progress) if progress is not None else None)
 
     # Without a terminal (nohup, a CI log) the bar is off; print one plain line per finished job instead.
     log_lines = progress is None and bar.disable
@@ -823,7 +830,8 @@ def sweep(spec_path: str | os.PathLike[str], results: str | os.PathLike[str], *,
         if r["status"] == "failed":
             tqdm.write(f"job {r['job']} failed: {r.get('error', 'see its run record')}", file=sys.stderr)
         if log_lines:
-            print(progress_line(spec.name, r, counts, len(jobs), time.monotonic() - started), file=sys.stderr, flush=True)
+            print(progress_line(spec.name, r, counts, len(jobs), time.monotonic() - started), file=sys.stderr,
+                  flush=True)
 
     try:
         if executor == "local":
