@@ -75,7 +75,8 @@ def spaces(discrete: bool = False):
     return obs, act
 
 
-def make_minari(dataset_id: str, fmt: str, *, discrete: bool = False, infos: bool = False, seed: int = 0, n_eps: int = 6):
+def make_minari(dataset_id: str, fmt: str, *, discrete: bool = False, infos: bool = False, seed: int = 0,
+                n_eps: int = 6):
     """Write a dataset with Minari's own ``create_dataset_from_buffers``; returns (specs, buffers)."""
     import minari
 
@@ -103,7 +104,8 @@ def minari_flat(dataset_id: str) -> dict[str, np.ndarray]:
     import minari
 
     d = minari.load_dataset(dataset_id)
-    out: dict[str, list] = {k: [] for k in ("observations", "next_observations", "actions", "rewards", "terminations", "truncations")}
+    out: dict[str, list] = {k: [] for k in ("observations", "next_observations", "actions", "rewards",
+                                            "terminations", "truncations")}
     for ep in d.iterate_episodes():
         out["observations"].append(ep.observations[:-1])
         out["next_observations"].append(ep.observations[1:])
@@ -138,14 +140,15 @@ def install_fake_jax(monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "jax.tree_util", tu)
 
 
-def write_d4rl(path: Path, *, next_obs: bool = True, n_eps: int = 5, seed: int = 0, extras: bool = True, float_flags: bool = False):
+def write_d4rl(path: Path, *, next_obs: bool = True, n_eps: int = 5, seed: int = 0, extras: bool = True,
+               float_flags: bool = False):
     """A D4RL-style file with infos/, nested metadata/ and attributes; returns the flat arrays."""
     rng = np.random.default_rng(seed)
-    O, NO, A, R, TE, TO = [], [], [], [], [], []
+    OB, NO, A, R, TE, TO = [], [], [], [], [], []
     for e in range(n_eps):
         t = int(rng.integers(3, 8))
         obs = np.stack([obs_value(e, i) for i in range(t + 1)]).astype(np.float32)
-        O.append(obs[:-1])
+        OB.append(obs[:-1])
         NO.append(obs[1:])
         A.append(rng.uniform(-1, 1, (t, 2)).astype(np.float32))
         R.append(rng.standard_normal(t).astype(np.float32))
@@ -154,7 +157,7 @@ def write_d4rl(path: Path, *, next_obs: bool = True, n_eps: int = 5, seed: int =
         TE.append(te)
         TO.append(to)
     arrays = {
-        "observations": np.concatenate(O),
+        "observations": np.concatenate(OB),
         "actions": np.concatenate(A),
         "rewards": np.concatenate(R),
         "terminals": np.concatenate(TE),

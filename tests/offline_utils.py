@@ -44,7 +44,8 @@ def random_transitions(n: int = 400, *, seed: int = 0, term_prob: float = 0.05) 
     return Transitions.validated(
         observations=obs,
         actions=rng.uniform(-1, 1, size=(n, ACT_DIM)).astype(np.float32),
-        rewards=(np.round(4096 * (np.sin(obs[:, 0]) + 0.1 * rng.normal(size=n)).clip(-1.9, 1.9)) / 4096).astype(np.float32),
+        rewards=(np.round(4096 * (np.sin(obs[:, 0]) + 0.1 * rng.normal(size=n)).clip(-1.9, 1.9))
+                 / 4096).astype(np.float32),
         next_observations=next_obs,
         terminations=terms,
         truncations=truncs,

@@ -16,8 +16,8 @@ offshift's helpers. Only three things cross the line, and only here:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
 from torch import nn

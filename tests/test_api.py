@@ -20,9 +20,11 @@ HEAVY = ("torch", "numpy", "gymnasium", "h5py", "minari", "matplotlib", "scipy")
 
 def _python(code: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
     """``code`` in a fresh interpreter that imports this checkout's offshift, one torch thread."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     env.pop("OFFSHIFT_DATASETS_DIR", None)  # the shipped data, wherever this offshift finds it
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)
 
 
 def readme_api_example() -> str:
@@ -43,7 +45,8 @@ def test_readme_api_example_runs(tmp_path):
     lines = out.stdout.splitlines()
     assert lines[0].startswith("zero-action policy: return ")
     assert [line.split()[:2] for line in lines[1:]] == [["bcq", "b=+0"], ["bcq", "b=+8"]]
-    assert sorted(p.name for p in (tmp_path / "runs" / "bcq" / "records").glob("*.json")) == ["00_b+0.json", "01_b+8.json"]
+    records = tmp_path / "runs" / "bcq" / "records"
+    assert sorted(p.name for p in records.glob("*.json")) == ["00_b+0.json", "01_b+8.json"]
 
 
 def test_import_offshift_loads_no_heavy_package(tmp_path):

@@ -13,8 +13,17 @@ from offshift.algos.registry import Spaces
 from offshift.errors import ConfigError
 from offshift.nets import VectorizedMLP
 
-from offline_utils import SPACES, buffer_for, network_params, random_transitions, roundtrip, snapshot, tiny_config
-from offline_utils import assert_same_seed_is_bitwise_deterministic, run_updates
+from offline_utils import (
+    SPACES,
+    assert_same_seed_is_bitwise_deterministic,
+    buffer_for,
+    network_params,
+    random_transitions,
+    roundtrip,
+    run_updates,
+    snapshot,
+    tiny_config,
+)
 
 
 def test_defaults_are_the_authors():
@@ -27,8 +36,8 @@ def test_defaults_are_the_authors():
     assert (c.num_sampled_actions, c.num_eval_actions, c.kl_weight) == (10, 100, 0.5)
     agent = bcq.make(c, SPACES, members=1, seed=0)
     assert agent.latent_dim == 2 * SPACES.action_dim
-    assert [l.out_features for l in agent.critic.layers] == [400, 300, 1]
-    assert [l.out_features for l in agent.decoder.layers] == [750, 750, SPACES.action_dim]
+    assert [layer.out_features for layer in agent.critic.layers] == [400, 300, 1]
+    assert [layer.out_features for layer in agent.decoder.layers] == [750, 750, SPACES.action_dim]
 
 
 @pytest.mark.parametrize("name", sorted(bcq.PRESETS))

@@ -12,9 +12,10 @@ import h5py
 import numpy as np
 import pytest
 
+from offshift.cli import main
+
 from _data_helpers import file_hash, tree_listing, write_d4rl
 from cli_helpers import assert_one_line_error, run_cli
-from offshift.cli import main
 
 
 def _bad_file(kind, tmp_path):
@@ -72,7 +73,8 @@ def test_bad_source_files(kind, tmp_path, capsys):
 
 def test_allow_nonfinite_accepts_nan(tmp_path, capsys):
     src, _ = _bad_file("nan reward", tmp_path)
-    code, out, err = run_cli(["relabel", str(src), "--shift", "1", "--out", str(tmp_path / "ok.hdf5"), "--allow-nonfinite"], capsys)
+    code, out, err = run_cli(["relabel", str(src), "--shift", "1", "--out", str(tmp_path / "ok.hdf5"),
+                              "--allow-nonfinite"], capsys)
     assert code == 0, err
     import offshift.data as od
 
@@ -203,7 +205,8 @@ def test_export_policy_never_replaces_a_folder(tmp_path, capsys):
     import torch
 
     ckpt = tmp_path / "step_000000001.pt"
-    torch.save({"agent": {"actor": {"layers.0.weight": torch.zeros(1, 3, 2), "layers.0.bias": torch.zeros(1, 1, 2)}}}, ckpt)
+    torch.save({"agent": {"actor": {"layers.0.weight": torch.zeros(1, 3, 2), "layers.0.bias": torch.zeros(1, 1, 2)}}},
+               ckpt)
     folder = tmp_path / "keep"
     folder.mkdir()
     (folder / "precious.txt").write_text("x")

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import assert_one_line_error, run_cli
 from offshift.records import RunRecord, load_records
+
+from cli_helpers import assert_one_line_error, run_cli
 
 TINY_BCQ = ["--set", "actor_hidden=[16,16]", "--set", "critic_hidden=[16,16]", "--set", "vae_hidden=[16,16]",
             "--set", "num_eval_actions=4"]
@@ -135,9 +136,9 @@ def test_dataset_env_mismatch_is_one_line(tmp_path, capsys, kind, extra, message
 
 
 def test_dataset_saved_by_offshift_names_its_env(tmp_path, capsys):
-    from test_train import pendulum_data
-
     from offshift.data import save
+
+    from test_train import pendulum_data
 
     save(pendulum_data(episodes=2, length=10), str(tmp_path / "p.hdf5"))
     argv = ["train", "--algo", "cql", "--dataset", str(tmp_path / "p.hdf5"), "--preset", "small", "--steps", "3",
@@ -158,10 +159,10 @@ def test_missing_dataset_is_one_line(tmp_path, capsys):
 @pytest.mark.parametrize("algo", ["bcq", "cql"])
 def test_real_algorithms_resume_exactly(tmp_path, algo):
     """BCQ and CQL (tiny nets) on the shared Trainer: crash + resume == uninterrupted, bit for bit."""
-    from test_train import agent_state, assert_same_tensors, pendulum_data
-
     from offshift.offline import OfflineRunConfig, train_offline
     from offshift.trainer import TrainerConfig
+
+    from test_train import agent_state, assert_same_tensors, pendulum_data
 
     data = pendulum_data(episodes=3, length=20)
     overrides = {"bcq": {"actor_hidden": (16, 16), "critic_hidden": (16, 16), "vae_hidden": (16, 16),
@@ -196,7 +197,7 @@ def test_quickstart_smoke_prints_a_table_from_records(tmp_path, capsys):
     assert sorted((r.algorithm, r.shift) for r in recs) == [("bcq", 0.0), ("bcq", 8.0), ("cql", 0.0), ("cql", 8.0)]
     assert all(r.env_id == "Hopper-v5" and r.status == "completed" and r.final_score is not None for r in recs)
     lines = out.splitlines()
-    assert lines[0].split()[:3] == ["dataset", "algo", "shift"] and len([l for l in lines if "hopper" in l]) == 4
+    assert lines[0].split()[:3] == ["dataset", "algo", "shift"] and len([ln for ln in lines if "hopper" in ln]) == 4
     for r in recs:
         assert f"{r.final_score:.1f}" in out
     # a second call reuses the finished runs (same numbers)
@@ -217,7 +218,8 @@ def test_negative_shift_lists_parse_without_equals():
 @pytest.mark.parametrize(
     "argv",
     [
-        ["train", "--algo", "bcq", "--dataset", "d", "--steps", "1", "--out", "o", "--shifts", "-8,0", "--set", "tau=0.01"],
+        ["train", "--algo", "bcq", "--dataset", "d", "--steps", "1", "--out", "o", "--shifts", "-8,0", "--set",
+         "tau=0.01"],
         ["online", "--algo", "rrs", "--env", "Hopper-v5", "--steps", "10", "--out", "o", "--shifts=-0.5,0,0.5"],
     ],
 )

@@ -16,8 +16,17 @@ from offshift.algos.base import Agent
 from offshift.algos.registry import Spaces
 from offshift.errors import ConfigError
 
-from offline_utils import SPACES, buffer_for, network_params, random_transitions, roundtrip, snapshot, tiny_config
-from offline_utils import assert_same_seed_is_bitwise_deterministic, run_updates
+from offline_utils import (
+    SPACES,
+    assert_same_seed_is_bitwise_deterministic,
+    buffer_for,
+    network_params,
+    random_transitions,
+    roundtrip,
+    run_updates,
+    snapshot,
+    tiny_config,
+)
 
 
 def test_defaults_are_the_authors():
@@ -92,7 +101,8 @@ def test_default_init_is_nn_linear_bit_for_bit():
         torch.nn.init.kaiming_uniform_(ref.weight, a=math.sqrt(5), generator=g)
         torch.nn.init.uniform_(ref.bias, -1 / math.sqrt(n_in), 1 / math.sqrt(n_in), generator=g)
         for m in range(2):
-            assert torch.equal(net.layers[i].weight[m], ref.weight.T) and torch.equal(net.layers[i].bias[m, 0], ref.bias)
+            assert (torch.equal(net.layers[i].weight[m], ref.weight.T)
+                    and torch.equal(net.layers[i].bias[m, 0], ref.bias))
 
 
 def test_warmup_fraction_resolves_against_the_budget_and_an_explicit_count_wins():
@@ -127,10 +137,10 @@ def test_check_warmup_names_the_field_and_the_numbers():
 
 def test_cli_refuses_a_budget_that_ends_inside_the_warm_up(tmp_path, capsys):
     """The issue's command: the paper preset's 40,000-update warm-up against --steps 300."""
+    from offshift.data import save
+
     from cli_helpers import assert_one_line_error, run_cli
     from test_train import pendulum_data
-
-    from offshift.data import save
 
     save(pendulum_data(episodes=2, length=10), str(tmp_path / "p.hdf5"))
     argv = ["train", "--algo", "cql", "--dataset", str(tmp_path / "p.hdf5"), "--shifts", "-8,0,1,8,20,50",
@@ -200,7 +210,7 @@ def test_regulariser_matches_a_plain_per_critic_loop():
         for m in range(M):
             member = slice(i * M + m, i * M + m + 1)
 
-            def q(a):  # a [B, K, 2] -> Q_i of member m at (obs repeated K times, a): [B, K]
+            def q(a, member=member):  # a [B, K, 2] -> Q_i of member m at (obs repeated K times, a): [B, K]
                 x = torch.cat([obs.repeat_interleave(a.shape[1], 0), a.reshape(-1, 2)], -1)[None]
                 return C.mlp_forward(agent.critic, x, members=member).view(B, -1)
 
@@ -237,7 +247,7 @@ def test_bc_warm_up_ignores_the_critic_then_follows_it():
         for p in b.critic.parameters():
             p.add_(0.5)  # a different critic
     for step in range(5):
-        ma, mb = a.update(buf_a.sample(32)), b.update(buf_b.sample(32))
+        ma, _ = a.update(buf_a.sample(32)), b.update(buf_b.sample(32))
         assert ma["bc"].item() == float(step < 3)
         same = all(torch.equal(x, y) for x, y in zip(a.actor.parameters(), b.actor.parameters()))
         assert same == (step < 3), step

@@ -12,8 +12,9 @@ import pytest
 
 import offshift.data.minari_arrow as minari_arrow
 import offshift.data.minari_read as minari_read
-from _data_helpers import make_minari
 from offshift.data.minari_io import cache_file, load_minari, load_minari_folder, save_minari
+
+from _data_helpers import make_minari
 
 ARRAYS = ("observations", "actions", "rewards", "next_observations", "terminations", "truncations", "episode_starts")
 
@@ -70,7 +71,8 @@ def episode_reads(monkeypatch):
     return calls
 
 
-@pytest.mark.parametrize("fmt, kw", [("hdf5", {"infos": True}), ("arrow", {"infos": True}), ("hdf5", {"discrete": True})])
+@pytest.mark.parametrize("fmt, kw",
+                         [("hdf5", {"infos": True}), ("arrow", {"infos": True}), ("hdf5", {"discrete": True})])
 def test_cache_hit_is_bit_identical(fmt, kw, minari_root, offshift_cache, episode_reads):
     folder = _make(minari_root, "tests/c-v0", fmt, **kw)
     ref = load_minari("tests/c-v0", cache=False)

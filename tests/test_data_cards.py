@@ -134,7 +134,8 @@ def test_existing_build_refused_unless_force(tmp_path):
 
 def test_npz_actor_policy(tmp_path):
     rng = np.random.default_rng(0)
-    layers = [(rng.standard_normal((3, 8)), rng.standard_normal(8)), (rng.standard_normal((8, 1)), rng.standard_normal(1))]
+    layers = [(rng.standard_normal((3, 8)), rng.standard_normal(8)),
+              (rng.standard_normal((8, 1)), rng.standard_normal(1))]
     save_actor_npz(tmp_path / "actor.npz", layers)
     import gymnasium as gym
 
@@ -183,9 +184,12 @@ def test_npz_actor_needs_both_normalisation_fields(tmp_path, given, missing):
         ({"env_id": "Pendulum-v1", "transitions": 10}, "required field 'dataset_id'"),
         ({"dataset_id": "bad id", "env_id": "Pendulum-v1", "transitions": 10}, "field 'dataset_id'"),
         ({"dataset_id": "offshift/x-v0", "env_id": "Pendulum-v1", "transitions": 0}, "field 'transitions'"),
-        ({"dataset_id": "offshift/x-v0", "env_id": "Pendulum-v1", "transitions": 5, "action_noise": -1.0}, "action_noise"),
-        ({"dataset_id": "offshift/x-v0", "env_id": "Pendulum-v1", "transitions": 5, "polcy": "random"}, "unknown field"),
-        ({"dataset_id": "offshift/x-v0", "env_id": "Pendulum-v1", "transitions": 5, "policy": "x.pt"}, "field 'policy'"),
+        ({"dataset_id": "offshift/x-v0", "env_id": "Pendulum-v1", "transitions": 5, "action_noise": -1.0},
+         "action_noise"),
+        ({"dataset_id": "offshift/x-v0", "env_id": "Pendulum-v1", "transitions": 5, "polcy": "random"},
+         "unknown field"),
+        ({"dataset_id": "offshift/x-v0", "env_id": "Pendulum-v1", "transitions": 5, "policy": "x.pt"},
+         "field 'policy'"),
     ],
 )
 def test_bad_cards(tmp_path, fields, match):

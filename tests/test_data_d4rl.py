@@ -6,10 +6,11 @@ import h5py
 import numpy as np
 import pytest
 
-from _data_helpers import file_hash, obs_value, write_d4rl
 from offshift.data._hdf5 import dataset_to_array
 from offshift.data.d4rl_io import load_d4rl, save_d4rl
 from offshift.errors import DatasetError
+
+from _data_helpers import file_hash, obs_value, write_d4rl
 
 
 def _h5_contents(path):

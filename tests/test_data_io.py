@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 import offshift.data as od
-from _data_helpers import make_minari, write_d4rl
 from offshift.data.io import dest_format, resolve
 from offshift.errors import ConfigError, DatasetError
+
+from _data_helpers import make_minari, write_d4rl
 
 
 def test_exports():

@@ -11,15 +11,17 @@ import warnings
 import numpy as np
 import pytest
 
-from _data_helpers import file_hash, install_fake_jax, make_minari, minari_flat, obs_value
 from offshift.data.minari_io import check_dataset_id, load_minari, load_minari_folder, save_minari
 from offshift.errors import ConfigError, DatasetError
+
+from _data_helpers import file_hash, install_fake_jax, make_minari, minari_flat, obs_value
 
 FORMATS = ["hdf5", "arrow"]
 
 
 def _assert_same_arrays(a, b):
-    for name in ("observations", "actions", "rewards", "next_observations", "terminations", "truncations", "episode_starts"):
+    for name in ("observations", "actions", "rewards", "next_observations", "terminations", "truncations",
+                 "episode_starts"):
         x, y = getattr(a, name), getattr(b, name)
         assert x.dtype == y.dtype, name
         assert np.array_equal(x, y), name
@@ -299,7 +301,7 @@ def test_flat_index_matches_reading_episodes(fmt, minari_root, monkeypatch):
 def test_flat_index_ignored_when_episodes_change(minari_root):
     import minari
 
-    from _data_helpers import make_buffers, episode_specs
+    from _data_helpers import episode_specs, make_buffers
 
     make_minari("tests/stale-src-v0", "hdf5")
     save_minari(load_minari("tests/stale-src-v0"), "tests/stale-v0")

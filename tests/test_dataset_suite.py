@@ -13,7 +13,7 @@ from offshift.cli import main as cli_main
 from offshift.collect.generate import build, generate
 from offshift.data.cards import PolicyInfo, get_card, load_card
 from offshift.data.npz_actor import NpzActor, save_actor_npz
-from offshift.errors import ConfigError, DatasetError
+from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, train_online
 from offshift.trainer import list_checkpoints
 
@@ -130,7 +130,8 @@ def test_imperfect_noise_statistics(tmp_path):
     base = {**PENDULUM, "policy": "expert.npz", "transitions": 2000}
     coin = generate(load_card(_write_card(tmp_path, "coin", {**base, "random_action_prob": 0.3})), progress=False)
     gauss = generate(load_card(_write_card(tmp_path, "gauss", {**base, "action_noise": 0.3})), progress=False)
-    both = generate(load_card(_write_card(tmp_path, "imperfect", {**base, "action_noise": 0.3, "random_action_prob": 0.3})),
+    both = generate(load_card(_write_card(tmp_path, "imperfect",
+                                          {**base, "action_noise": 0.3, "random_action_prob": 0.3})),
                     progress=False)
     imitate = generate(load_card(_write_card(tmp_path, "imitate", base)), progress=False)
     actor = NpzActor(tmp_path / "expert.npz", gym.make("Pendulum-v1").action_space)
@@ -269,7 +270,8 @@ def test_replay_card_extracts_the_buffer(tmp_path, pendulum_run):
     assert np.allclose(d.episode_returns()[:4], [e.episode_return for e in rec.train_episodes], atol=1e-3)
     # the recorded reset seeds reproduce every episode in a fresh env (the collector's seeding rule)
     obs, rew, te, tr = _replay_env(d, "Pendulum-v1", {"max_episode_steps": 70})
-    rows = np.concatenate([np.arange(s, s + n + 1) + i for i, (s, n) in enumerate(zip(d.episode_starts, d.episode_lengths))])
+    rows = np.concatenate([np.arange(s, s + n + 1) + i
+                           for i, (s, n) in enumerate(zip(d.episode_starts, d.episode_lengths))])
     from offshift.data.minari_io import episode_observations
 
     assert np.array_equal(np.stack(obs), episode_observations(d)) and len(rows) == len(obs)
@@ -309,6 +311,20 @@ def test_replay_card_extracts_the_buffer(tmp_path, pendulum_run):
     from offshift.data.minari_io import load_minari_folder
 
     assert load_minari_folder(path).checksum() == d.checksum()
+
+
+def test_replay_card_needs_the_trainer_state(tmp_path, pendulum_run):
+    # a checkpoint with buffer and collector but no trainer state (its episode log) was a TypeError
+    import shutil
+
+    ckpt, _ = pendulum_run
+    state = torch.load(ckpt, weights_only=True)
+    del state["trainer"]
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    shutil.copytree(ckpt.parent.parent / "records", tmp_path / "run" / "records")
+    torch.save(state, tmp_path / "run" / "checkpoints" / ckpt.name)
+    with pytest.raises(CheckpointError, match="no collector or trainer state"):
+        generate(_replay_card(tmp_path, tmp_path / "run" / "checkpoints" / ckpt.name, "notrainer"), progress=False)
 
 
 def test_replay_card_exact_rewards_wrapped_ring_and_terminations(tmp_path):

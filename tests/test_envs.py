@@ -34,7 +34,8 @@ def test_minigrid_encoding_is_normalized_view_plus_heading():
     obs, _ = env.reset(seed=3)
     raw = env.unwrapped.gen_obs()  # the dict observation of the same state
     image = raw["image"].astype(np.float32)
-    expected = np.concatenate([(image / np.array([10.0, 5.0, 2.0], dtype=np.float32)).reshape(-1), np.eye(4)[raw["direction"]]])
+    expected = np.concatenate([(image / np.array([10.0, 5.0, 2.0], dtype=np.float32)).reshape(-1),
+                               np.eye(4)[raw["direction"]]])
     np.testing.assert_allclose(obs, expected.astype(np.float32), rtol=0, atol=0)
     assert obs.dtype == np.float32 and obs.min() >= 0.0 and obs.max() <= 1.0
     assert obs[-4:].sum() == 1.0 and obs[-4:].argmax() == env.unwrapped.agent_dir

@@ -21,9 +21,10 @@ import numpy as np
 import pytest
 
 import offshift.data as od
-from _data_helpers import file_hash, write_d4rl
-from cli_helpers import assert_one_line_error, run_cli
 from offshift.records import RecordError, RunRecord, load_records
+
+from _data_helpers import write_d4rl
+from cli_helpers import assert_one_line_error, run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -122,8 +123,10 @@ def test_minari_write_onto_a_full_filesystem_is_one_line(tmp_path, capsys, monke
     src = ROOT / "datasets" / "data" / "hopper-medium-10k.hdf5"
     usage = collections.namedtuple("usage", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 100_000, 100_000))
-    code, _, err = run_cli(["relabel", str(src), "--shift", "1", "--format", "minari", "--out", "tests/full-v0"], capsys)
-    assert_one_line_error(code, err, "relabel", "not enough space to write the dataset (needs about 1.5 MiB, 0.1 MiB free")
+    code, _, err = run_cli(["relabel", str(src), "--shift", "1", "--format", "minari", "--out", "tests/full-v0"],
+                           capsys)
+    assert_one_line_error(code, err, "relabel", "not enough space to write the dataset (needs about 1.5 "
+                                                "MiB, 0.1 MiB free")
     assert not list(minari_root.rglob("*full*"))
 
 
@@ -141,7 +144,8 @@ def test_minari_write_onto_a_real_small_tmpfs(tmp_path, capsys, monkeypatch):
         assert len(proc.stderr.strip().splitlines()) == 1 and "not enough space" in proc.stderr
         assert not [p for p in small.rglob("*") if p.is_file() and p.name != "namespace_metadata.json"]
         proc = subprocess.run([sys.executable, "-m", "offshift", "relabel", str(src), "--shift", "1", "--out",
-                               str(small / "d.hdf5")], capture_output=True, text=True, timeout=120)  # D4RL: HDF5's ENOSPC
+                               str(small / "d.hdf5")], capture_output=True, text=True,
+                              timeout=120)  # D4RL: HDF5's ENOSPC
         assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
             f"offshift relabel: error: {small / 'd.hdf5'}: cannot write the file (no space left on the device)"]
         assert not [p for p in small.rglob("*") if p.is_file() and p.name != "namespace_metadata.json"]
@@ -170,7 +174,8 @@ def test_tampered_flat_index_is_not_trusted(tmp_path, minari_root):
     ("shift", "text", "field 'shift' must be a number or null, got \"text\""),
     ("status", "done", "field 'status' must be one of"),
     ("final", {"step": 1}, "field 'final.mean_return' is missing"),
-    ("curve", [{"step": "x", "mean_return": 1, "std_return": 0, "normalized_score": None, "returns": [], "lengths": []}],
+    ("curve",
+     [{"step": "x", "mean_return": 1, "std_return": 0, "normalized_score": None, "returns": [], "lengths": []}],
      "field 'curve[0].step' must be an integer"),
     ("dataset", {"checksum": 5}, "field 'dataset.dataset_id' is missing"),
 ])
@@ -184,7 +189,8 @@ def test_mistyped_record_names_the_file_and_field(tmp_path, field, value, match)
         load_records([tmp_path])
 
 
-@pytest.mark.parametrize("text", ["[" * 100_000 + "]" * 100_000, '{"schema": 1, "extra": ' + "[" * 5000 + "]" * 5000 + "}",
+@pytest.mark.parametrize("text",
+                         ["[" * 100_000 + "]" * 100_000, '{"schema": 1, "extra": ' + "[" * 5000 + "]" * 5000 + "}",
                                   b"\xff\xfe not utf-8"])
 def test_hostile_record_files_are_record_errors(tmp_path, text):
     path = tmp_path / "r.json"

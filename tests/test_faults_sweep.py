@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pytest
 
-from cli_helpers import assert_one_line_error, run_cli
-from offshift.errors import ConfigError, OffshiftError
 from offshift.records import load_records
 from offshift.sweep import load_spec, plan, sweep
+
+from cli_helpers import assert_one_line_error, run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "datasets" / "data" / "pendulum-random-10k.hdf5"
@@ -34,7 +34,8 @@ def write_spec(path: Path, *, seeds=(0,), shifts=(0.0,), steps=4, checkpoint_eve
     ds = [str(DATA)] if datasets is None else datasets
     path.write_text(
         f'name = "f"\nkind = "offline"\ndatasets = {json.dumps(ds)}\nalgorithms = ["bcq"]\nshifts = {list(shifts)}\n'
-        f'seeds = {list(seeds)}\npreset = "small"\n{extra}[budget]\nsteps = {steps}\neval_every = 0\neval_episodes = 1\n'
+        f'seeds = {list(seeds)}\npreset = "small"\n{extra}[budget]\nsteps = {steps}\n'
+        'eval_every = 0\neval_episodes = 1\n'
         f"checkpoint_every = {checkpoint_every}\n{TINY}"
     )
     return path
@@ -67,7 +68,8 @@ def test_damaged_record_is_trained_again(tmp_path):
 def test_kill_9_of_a_two_worker_sweep_takes_its_workers_with_it(tmp_path):
     spec = write_spec(tmp_path / "s.toml", seeds=(0, 1, 2, 3), steps=3000, checkpoint_every=20)
     res = tmp_path / "res"
-    proc = subprocess.Popen([sys.executable, "-m", "offshift", "sweep", str(spec), "--results", str(res), "--workers", "2"],
+    proc = subprocess.Popen([sys.executable, "-m", "offshift", "sweep", str(spec), "--results", str(res), "--workers",
+                             "2"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     deadline = time.time() + 120

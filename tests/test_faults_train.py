@@ -17,8 +17,9 @@ import pytest
 import torch
 
 import offshift.data as od
-from cli_helpers import assert_one_line_error, run_cli
 from offshift.records import load_records
+
+from cli_helpers import assert_one_line_error, run_cli
 
 TINY_BCQ = ["--set", "actor_hidden=[8,8]", "--set", "critic_hidden=[8,8]", "--set", "vae_hidden=[8,8]",
             "--set", "num_eval_actions=2", "--set", "num_sampled_actions=2"]
@@ -206,11 +207,11 @@ def test_bad_flags_are_one_line(pendulum_file, tmp_path, capsys, extra, match):
 def test_library_path_uses_the_algorithms_batch_size(tmp_path):
     """train_offline samples (and records) the algorithm config's batch size, BCQ's 100 by default, like
     the CLI; the overrides set it; a hand-set TrainerConfig batch size that disagrees is refused."""
-    from test_train import pendulum_data
-
     from offshift.errors import ConfigError
     from offshift.offline import OfflineRunConfig, train_offline
     from offshift.trainer import TrainerConfig
+
+    from test_train import pendulum_data
 
     data = pendulum_data(episodes=2, length=10)
     tiny = {"actor_hidden": (8, 8), "critic_hidden": (8, 8), "vae_hidden": (8, 8), "num_eval_actions": 2,

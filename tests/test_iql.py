@@ -261,7 +261,7 @@ def shift_vs_init(cfg, *, terminal_mode: str, shift: float, steps: int):
 def test_shift_equals_init_offset_on_q_and_v_in_absorbing_mode():
     cfg = tiny(actor_lr_decay_steps=200, gamma=0.99)
     worst_q = worst_v = 0.0
-    for step, c, dq, dv, agent, metrics in shift_vs_init(cfg, terminal_mode="absorbing", shift=1.0, steps=150):
+    for step, c, dq, dv, agent, metrics in shift_vs_init(cfg, terminal_mode="absorbing", shift=1.0, steps=150):  # noqa: B007 (the last agent is read below)
         worst_q = max(worst_q, (dq - c).abs().max().item())
         worst_v = max(worst_v, (dv - c).abs().max().item())
         for k in ("critic_loss", "value_loss", "actor_loss", "adv_mean", "weight_mean", "weight_clipped"):
@@ -283,7 +283,7 @@ def test_shift_equals_init_offset_on_q_and_v_in_absorbing_mode():
 def test_shift_is_not_an_init_offset_in_plain_mode_with_terminations():
     # the negative control: a plain shift stops paying b at a termination, so the runs part
     worst = 0.0
-    for step, c, dq, dv, agent, metrics in shift_vs_init(tiny(), terminal_mode="plain", shift=1.0, steps=60):
+    for _step, c, dq, _dv, _agent, _metrics in shift_vs_init(tiny(), terminal_mode="plain", shift=1.0, steps=60):
         worst = max(worst, (dq - c).abs().max().item())
     assert worst > 1e-3, worst
 
@@ -315,10 +315,10 @@ def test_init_offsets_shift_every_critic_its_target_and_v_at_construction():
 def test_train_offline_runs_iql_with_shift_via_init(tmp_path):
     """IQL in the offline runner through its registry line: a sweep with --shift-via init, and
     the cosine schedule's length set to the run's budget."""
-    from test_train import pendulum_data
-
     from offshift.offline import OfflineRunConfig, train_offline
     from offshift.trainer import TrainerConfig
+
+    from test_train import pendulum_data
 
     run = OfflineRunConfig(
         algo="iql", dataset="<test>", shifts=(0.0, 8.0), terminal_mode="absorbing", shift_via="init",

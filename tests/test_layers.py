@@ -57,7 +57,8 @@ def test_dataset_making_sits_above_the_trainer():
     files, edges = ig.collect(ROOT / "offshift")
     assert {"offshift.collect.generate", "offshift.collect.replay", "offshift.collect.suite"} <= set(files)
     above = ("offshift.collect", "offshift.commands", "offshift.sweep", "offshift.leaderboard", "offshift.cli")
-    below = sorted({e.source for e in edges if e.target.startswith("offshift.collect") and not e.source.startswith(above)})
+    below = sorted({e.source for e in edges
+                    if e.target.startswith("offshift.collect") and not e.source.startswith(above)})
     assert not below, f"modules below collect/ import it: {below}"
 
 
@@ -131,7 +132,8 @@ def test_planted_cycles_are_found(tmp_path):
 
 @pytest.mark.parametrize("planted, code", [(False, 0), (True, 1)])
 def test_script_check_exit_status(tmp_path, planted, code):
-    root = _package(tmp_path, {"train.py": "", "data/a.py": "import offshift.train\n" if planted else "import offshift.data\n"})
+    root = _package(tmp_path,
+                    {"train.py": "", "data/a.py": "import offshift.train\n" if planted else "import offshift.data\n"})
     out = subprocess.run([sys.executable, str(SCRIPT), "--root", str(root), "--check"], capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == code, out.stdout + out.stderr
@@ -154,4 +156,5 @@ def test_planted_trainer_imports_are_found(tmp_path):
     })
     _, edges = ig.collect(root)
     bad = sorted((e.source, e.target, e.function_level) for e in trainer_violations(edges))
-    assert bad == [("offshift.trainer", "offshift.commands.train", True), ("offshift.trainer", "offshift.online", False)]
+    assert bad == [("offshift.trainer", "offshift.commands.train", True),
+                   ("offshift.trainer", "offshift.online", False)]

@@ -17,10 +17,11 @@ import pytest
 import offshift.data._minari_compat as compat
 import offshift.data.minari_arrow as minari_arrow
 import offshift.data.minari_read as minari_read
-from _data_helpers import make_minari
 from offshift.data.minari_io import check_dataset_id, is_dataset_id, load_minari_folder, save_minari
 from offshift.data.minari_io import minari_root as root_of_minari
 from offshift.errors import ConfigError, DatasetError
+
+from _data_helpers import make_minari
 
 ARRAYS = ("observations", "actions", "rewards", "next_observations", "terminations", "truncations", "episode_starts")
 IDS = ["ns/name-v0", "a/b/c-d_e-v12", "ns/name", "a/b-v0", "ns/na.me-v0", "name-v3", "ns/name-vX", "", "ns/-v0"]

@@ -105,7 +105,7 @@ def test_shift_equals_init_offset_in_absorbing_mode(case):
     mod, extra = CASES[case]
     cfg = tiny_config(mod, **extra)
     worst_q, worst_a = 0.0, 0.0
-    for step, c, dq, actions, metrics in _shift_vs_init(mod, cfg, terminal_mode="absorbing", shift=1.0, steps=150):
+    for _step, c, dq, actions, metrics in _shift_vs_init(mod, cfg, terminal_mode="absorbing", shift=1.0, steps=150):
         worst_q = max(worst_q, (dq - c).abs().max().item())
         worst_a = max(worst_a, (actions[0] - actions[1]).abs().max().item())
         # the metrics that must not see the offset, and the ones that see exactly c
@@ -125,7 +125,7 @@ def test_shift_is_not_an_init_offset_in_plain_mode_with_terminations(case):
     mod, extra = CASES[case]
     cfg = tiny_config(mod, **extra)
     worst = 0.0
-    for step, c, dq, actions, metrics in _shift_vs_init(mod, cfg, terminal_mode="plain", shift=1.0, steps=60):
+    for _step, c, dq, _actions, _metrics in _shift_vs_init(mod, cfg, terminal_mode="plain", shift=1.0, steps=60):
         worst = max(worst, (dq - c).abs().max().item())
     assert worst > 1e-3, worst
 
@@ -140,7 +140,8 @@ def test_init_offsets_shift_every_critic_and_target_at_construction(case):
     dq = shifted.q_values(obs, act) - plain.q_values(obs, act)  # [2, M, 5]
     torch.testing.assert_close(dq, torch.tensor([-10.0, 3.0]).view(1, 2, 1).expand(2, 2, 5))
     for name in ("critic_target",):
-        db = shifted.state_dict()["modules"][name]["layers.2.bias"] - plain.state_dict()["modules"][name]["layers.2.bias"]
+        db = (shifted.state_dict()["modules"][name]["layers.2.bias"]
+              - plain.state_dict()["modules"][name]["layers.2.bias"])
         torch.testing.assert_close(db[:, 0, 0], torch.tensor([-10.0, 3.0, -10.0, 3.0]))
     # everything else is untouched
     torch.testing.assert_close(shifted.act(torch.randn(2, 4, 3, generator=torch.Generator().manual_seed(1))),

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import assert_one_line_error, run_cli
 from offshift.cli import main as cli_main
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, build, train_online
 from offshift.relabel import shifted_rewards
 from offshift.trainer import list_checkpoints
+
+from cli_helpers import assert_one_line_error, run_cli
 
 
 def target(agent, b):
@@ -121,7 +122,8 @@ def test_timeouts_as_terminals_stores_a_truncation_as_a_terminal(tmp_path):
     run = OnlineRunConfig(algo="dqn", env_id="MountainCar-v0", steps=20, eval_every=0, checkpoint_every=0,
                           eval_episodes=1, overrides=TINY_DQN, timeouts_as_terminals=True)
     rec = train_online(run, tmp_path / "t", progress=False)[0]
-    plain = train_online(OnlineRunConfig(**{**run.__dict__, "timeouts_as_terminals": False}), tmp_path / "p", progress=False)[0]
+    plain = train_online(OnlineRunConfig(**{**run.__dict__, "timeouts_as_terminals": False}), tmp_path / "p",
+                         progress=False)[0]
     assert rec.extra["timeouts_as_terminals"] is True and plain.extra["timeouts_as_terminals"] is False
     assert rec.run_key != plain.run_key
 
@@ -231,7 +233,8 @@ def test_short_run_of_each_algorithm(tmp_path, algo, env_id, kw):
     assert len(rec.train_episodes) >= 1
     if env_kwargs:  # the training env was cut at 50 steps; evaluation runs the default task (200)
         assert {e.length for e in rec.train_episodes} == {50} and rec.final.lengths == (200,)
-    expected_shifts = {"td3": (-1.0,), "rrs": (-0.5, 0.0, 0.5), "dqn": (-0.5,), "rnd": (-1.0,)}.get(algo, (0.0, 0.0, 0.0))
+    expected_shifts = {"td3": (-1.0,), "rrs": (-0.5, 0.0, 0.5), "dqn": (-0.5,),
+                       "rnd": (-1.0,)}.get(algo, (0.0, 0.0, 0.0))
     assert rec.shifts == expected_shifts
     assert rec.shift == (expected_shifts[0] if algo in ("td3", "dqn", "rnd") else None)
     # the Config's shifts as given (rrs: its default grid is derived from shift_range); the record's are the values
@@ -239,7 +242,8 @@ def test_short_run_of_each_algorithm(tmp_path, algo, env_id, kw):
     assert rec.trainer_config["batch_size"] == rec.algo_config["batch_size"] == 16  # one batch size
     import csv
 
-    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    with open(tmp_path / "log.csv") as f:
+        rows = list(csv.DictReader(f))
     trained = [r for r in rows if r.get("updates") and int(r["updates"]) > 0]
     assert trained
     for r in trained:
@@ -402,8 +406,10 @@ def test_buffer_checkpoint_holds_only_the_filled_rows():
 
 def test_a_budget_that_ends_inside_the_random_warm_up_is_refused(capsys):
     # TD3's paper preset acts at random for its first 25,000 steps (sfujim/TD3 start_timesteps)
-    code, _, err = run_cli(["online", "--algo", "td3", "--env", "Hopper-v5", "--steps", "20000", "--out", "/nonexistent/x"], capsys)
-    assert code == 2 and "td3.start_steps=25,000" in err and "20,000 env steps" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_cli(["online", "--algo", "td3", "--env", "Hopper-v5", "--steps", "20000", "--out",
+                            "/nonexistent/x"], capsys)
+    assert code == 2 and "td3.start_steps=25,000" in err and "20,000 env steps" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_a_replay_buffer_that_cannot_fit_in_memory_is_refused_before_allocating(capsys):
@@ -436,7 +442,8 @@ def test_a_checkpoint_in_the_older_agent_layout_is_refused_with_a_checkpoint_err
         train_online(dataclasses.replace(run, steps=60), tmp_path, progress=False, resume=True)
 
 
-@pytest.mark.parametrize("algo,values", [("td3", (-5.0,)), ("rrs", (-1.0, 0.0, 2.0)), ("dqn", (-0.5,)), ("rnd", (-1.5,))])
+@pytest.mark.parametrize("algo,values",
+                         [("td3", (-5.0,)), ("rrs", (-1.0, 0.0, 2.0)), ("dqn", (-0.5,)), ("rnd", (-1.5,))])
 def test_cli_online_shifts_is_the_configs_shifts_for_every_algorithm(algo, values):
     from offshift.algos.registry import make_config
     from offshift.cli import build_parser
@@ -444,7 +451,8 @@ def test_cli_online_shifts_is_the_configs_shifts_for_every_algorithm(algo, value
     from offshift.commands.online import overrides
 
     def parse(*flags):
-        return build_parser().parse_args(["online", "--algo", algo, "--env", "E-v0", "--steps", "1", "--out", "o", *flags])
+        return build_parser().parse_args(["online", "--algo", algo, "--env", "E-v0", "--steps", "1", "--out", "o",
+                                          *flags])
 
     text = ",".join(f"{b:g}" for b in values)
     args = parse(f"--shifts={text}")
@@ -452,4 +460,5 @@ def test_cli_online_shifts_is_the_configs_shifts_for_every_algorithm(algo, value
     if len(values) == 1:  # the hidden older spellings take one shift and mean --shifts B
         for alias in ("--shift", "--reward-shift"):
             old = parse(alias, text)
-            assert overrides(old) == overrides(args) and canonical_command(old, "online") == canonical_command(args, "online")
+            assert overrides(old) == overrides(args)
+            assert canonical_command(old, "online") == canonical_command(args, "online")

@@ -22,7 +22,8 @@ from offshift.records import (
 
 
 def full_record(**changes) -> RunRecord:
-    p1 = EvalPoint(step=10, mean_return=12.5, std_return=1.5, normalized_score=3.25, returns=(11.0, 14.0), lengths=(5, 7))
+    p1 = EvalPoint(step=10, mean_return=12.5, std_return=1.5, normalized_score=3.25, returns=(11.0, 14.0),
+                   lengths=(5, 7))
     p2 = EvalPoint(step=20, mean_return=9.0, std_return=0.0, normalized_score=None, returns=(9.0, 9.0), lengths=(3, 3))
     fields = dict(
         run_key="abc",

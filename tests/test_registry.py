@@ -48,7 +48,8 @@ def test_every_agent_keeps_the_shared_names(name):
     state = agent.state_dict()
     assert state["algo"] == name and state["members"] == agent.members and state["num_updates"] == 0
     if s.kind == "online":
-        assert len(agent.reward_shifts) == agent.members and isinstance(agent.insert_bonus(torch.zeros(3), torch.zeros(3)), float)
+        assert len(agent.reward_shifts) == agent.members
+        assert isinstance(agent.insert_bonus(torch.zeros(3), torch.zeros(3)), float)
 
 
 def _tiny(name):

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 import offshift.data as od
-from _data_helpers import file_hash, make_minari, write_d4rl
 from offshift.cli import main
 from offshift.commands.relabel import shift_tag
 from offshift.data.minari_io import is_dataset_id
 from offshift.relabel import relabel
+
+from _data_helpers import file_hash, make_minari, write_d4rl
 
 UNCHANGED = ("observations", "actions", "next_observations", "terminations", "truncations", "episode_starts")
 
@@ -22,7 +23,8 @@ def _assert_only_rewards_changed(a, b, k, shift, *, terminal=None):
     assert sorted(a.extras) == sorted(b.extras)
     for key in a.extras:
         x, y = a.extras[key], b.extras[key]
-        assert x.dtype == y.dtype and (x.tolist() == y.tolist() if x.dtype == object else x.tobytes() == y.tobytes()), key
+        assert x.dtype == y.dtype, key
+        assert x.tolist() == y.tolist() if x.dtype == object else x.tobytes() == y.tobytes(), key
     expect = (k * a.rewards.astype(np.float64) + shift).astype(a.rewards.dtype)
     if terminal is not None:
         expect = np.where(a.terminations, (k * a.rewards.astype(np.float64) + terminal).astype(a.rewards.dtype), expect)

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 import offshift.data as od
-from cli_helpers import assert_one_line_error, run_cli
 from offshift.errors import ConfigError
 from offshift.records import RunRecord, load_records
+
+from cli_helpers import assert_one_line_error, run_cli
 
 TINY_BCQ = ["--set", "actor_hidden=[8,8]", "--set", "critic_hidden=[8,8]", "--set", "vae_hidden=[8,8]",
             "--set", "num_eval_actions=2", "--set", "num_sampled_actions=2"]
@@ -44,7 +45,8 @@ def _train_args(data: Path, out: Path, *extra: str) -> list[str]:
 def test_second_relabel_refused_naming_the_first(shifted, tmp_path, capsys):
     again = tmp_path / "hopper-b16.hdf5"
     code, _, err = run_cli(["relabel", str(shifted), "--shift", "8", "--out", str(again)], capsys)
-    assert_one_line_error(code, err, "relabel", "hopper-b8.hdf5: provenance already records a relabel (k=1, b=+8, plain); "
+    assert_one_line_error(code, err, "relabel", "hopper-b8.hdf5: provenance already records a relabel "
+                                                "(k=1, b=+8, plain); "
                                                 "pass --allow-reshift to shift again")
     assert not again.exists()
     code, _, err = run_cli(["relabel", str(shifted), "--shift", "8", "--out", str(again), "--allow-reshift"], capsys)
@@ -113,12 +115,14 @@ def test_sweep_refuses_before_the_first_job(shifted, tmp_path):
     from offshift.sweep import sweep
 
     spec = _spec(tmp_path / "s.toml", shifted, shifts=[0.0, 8.0])
-    with pytest.raises(ConfigError, match=r"hopper-b8.hdf5: provenance already records a relabel \(k=1, b=\+8, plain\); "
+    with pytest.raises(ConfigError,
+                       match=r"hopper-b8.hdf5: provenance already records a relabel \(k=1, b=\+8, plain\); "
                                           r"set allow_reshift = true in the spec to shift again"):
         sweep(spec, tmp_path / "res", progress=False)
     assert not (tmp_path / "res" / "runs").exists()
     # b = 0 only: fine
-    assert sweep(_spec(tmp_path / "s0.toml", shifted, shifts=[0.0]), tmp_path / "res0", progress=False)["completed"] == 1
+    assert sweep(_spec(tmp_path / "s0.toml", shifted, shifts=[0.0]), tmp_path / "res0",
+                 progress=False)["completed"] == 1
 
 
 def test_sweep_allow_reshift_keeps_run_keys(shifted, tmp_path):

@@ -60,11 +60,11 @@ def test_t_interval_coverage(n, noise):
     x = rng.normal(size=(sims, n)) if noise == "normal" else rng.standard_t(3, size=(sims, n))
     m = x.mean(axis=1)
     half = sps.t.ppf(0.975, n - 1) * x.std(axis=1, ddof=1) / np.sqrt(n)
-    cover = float(np.mean((m - half <= 0) & (0 <= m + half)))
+    cover = float(np.mean((m - half <= 0) & (m + half >= 0)))
     # the old rule for contrast: the percentile bootstrap of the mean
     boot = np.array([stats.stratified_bootstrap([row], stats.agg_mean, reps=400, seed=i)[1:]
                      for i, row in enumerate(x[:400])])
-    boot_cover = float(np.mean((boot[:, 0] <= 0) & (0 <= boot[:, 1])))
+    boot_cover = float(np.mean((boot[:, 0] <= 0) & (boot[:, 1] >= 0)))
     # one row checked against the function the leaderboard calls
     assert stats.t_interval(x[0]) == pytest.approx((m[0], m[0] - half[0], m[0] + half[0]))
     msg = (f"n = {n}, {noise} scores: t-interval coverage {cover:.4f} over {sims} samples "

@@ -86,7 +86,8 @@ def test_suite_writes_twelve_loadable_cards_and_two_policies(suite):
     assert (folder / "policies" / "pendulum-medium.npz").is_file()
     e = get_card("pendulum-expert", folder)
     assert e.policy == "policies/pendulum-expert.npz" and e.action_noise == 0.1 and e.transitions == 1000
-    assert e.policy_info.steps == 400 and e.policy_info.checkpoint == "runs/pendulum-td3-s0/checkpoints/step_000000400.pt"
+    assert e.policy_info.steps == 400
+    assert e.policy_info.checkpoint == "runs/pendulum-td3-s0/checkpoints/step_000000400.pt"
     assert e.policy_info.command == COMMAND and e.policy_info.notes == "stopped early"
     assert e.checksum is None  # full size: no build unless --build-full
     assert get_card("pendulum-medium-replay", folder).checksum  # ... except the (cheap) replay card

@@ -41,7 +41,8 @@ checkpoint_every = {checkpoint_every}
 
 
 def numbers(results: Path) -> dict:
-    return {(r.shift, r.seed): r.numbers()["final"] for r in load_records([results / "runs"]) if r.status == "completed"}
+    return {(r.shift, r.seed): r.numbers()["final"]
+            for r in load_records([results / "runs"]) if r.status == "completed"}
 
 
 def test_expand_and_keys(tmp_path):
@@ -60,7 +61,8 @@ def test_bad_spec_is_a_config_error(tmp_path):
     from offshift.errors import ConfigError
 
     p = tmp_path / "bad.toml"
-    p.write_text('kind = "offline"\nseeds = [0]\ndatasets = ["x"]\nalgorithms = ["bcq"]\nbogus = 1\n[budget]\nsteps = 1\n')
+    p.write_text('kind = "offline"\nseeds = [0]\ndatasets = ["x"]\nalgorithms = ["bcq"]\nbogus = 1\n'
+                 '[budget]\nsteps = 1\n')
     with pytest.raises(ConfigError, match="bad.toml: unknown field 'bogus'"):
         load_spec(p)
 
@@ -160,8 +162,9 @@ BAD_SPECS = [
 
 @pytest.mark.parametrize("text, match", BAD_SPECS, ids=[f"{i}-{m}" for i, (_, m) in enumerate(BAD_SPECS)])
 def test_bad_spec_values_are_config_errors(tmp_path, capsys, text, match):
-    from cli_helpers import assert_one_line_error, run_cli
     from offshift.errors import ConfigError
+
+    from cli_helpers import assert_one_line_error, run_cli
 
     p = tmp_path / "bad.toml"
     p.write_text(text)
@@ -204,7 +207,8 @@ def test_only_selects_a_slice_with_the_full_sweeps_keys(tmp_path):
     full_keys = {k for j in full for k in j.run_keys}
     assert {k for j in jobs for k in j.run_keys} <= full_keys  # a slice of the same sweep
     online = tmp_path / "on.toml"
-    online.write_text(ONLINE_HEAD.replace('"dqn"}]', '"dqn"}, {label = "DQN -0.5", algo = "dqn", overrides = {shift = -0.5}}]')
+    online.write_text(ONLINE_HEAD.replace('"dqn"}]', '"dqn"}, {label = "DQN -0.5", algo = "dqn", overrides = '
+                                                     '{shift = -0.5}}]')
                       + 'seeds = [0, 1]\n[budget]\nsteps = 5\n')
     picked, _ = plan(load_spec(online), tmp_path / "res", parse_only(["label=DQN -0.5", "env=MountainCar-v0"]))
     assert len(picked) == 2 and all(j.labels == ("DQN -0.5",) for j in picked)
@@ -243,9 +247,9 @@ def test_a_full_disk_stops_the_sweep_with_one_line(tmp_path, capsys, monkeypatch
     import builtins
     import errno
 
-    from cli_helpers import assert_one_line_error, run_cli
-
     import offshift.trainer
+
+    from cli_helpers import assert_one_line_error, run_cli
 
     calls = []
 

@@ -43,7 +43,8 @@ def batch(K=1, B=32, seed=0, masks=False, terminal=0.25):
 # -- configs ----------------------------------------------------------------------------
 def test_defaults_are_the_authors():
     c = td3.Config()
-    assert (c.hidden, c.actor_lr, c.critic_lr, c.batch_size, c.gamma, c.tau) == ((256, 256), 3e-4, 3e-4, 256, 0.99, 0.005)
+    assert ((c.hidden, c.actor_lr, c.critic_lr, c.batch_size, c.gamma, c.tau)
+            == ((256, 256), 3e-4, 3e-4, 256, 0.99, 0.005))
     assert (c.policy_noise, c.noise_clip, c.policy_delay, c.exploration_noise) == (0.2, 0.5, 2, 0.1)
     assert c.start_steps == 25_000 and isinstance(c.start_steps, int)
     assert c.K == 1 and c.reward_shifts == (0.0,) and c.shifts is None
@@ -68,10 +69,12 @@ def test_registry_names_set_the_variant():
 
 def test_rrs_shift_grids_match_the_paper():
     # Sun et al. appendix C.2: RRS-7 0.5 uses -0.5, -0.33, -0.17, 0, 0.17, 0.33, 0.5; RRS-3 1.0 uses -1, 0, 1
-    np.testing.assert_allclose(make_config("rrs", num_critics=7).reward_shifts, [-0.5, -0.33, -0.17, 0, 0.17, 0.33, 0.5], atol=0.005)
+    np.testing.assert_allclose(make_config("rrs", num_critics=7).reward_shifts,
+                               [-0.5, -0.33, -0.17, 0, 0.17, 0.33, 0.5], atol=0.005)
     np.testing.assert_allclose(make_config("rrs", shift_range=1.0).reward_shifts, [-1.0, 0.0, 1.0])
     np.testing.assert_allclose(
-        make_config("rrs", num_critics=7, shift_range=1.0).reward_shifts, [-1, -0.67, -0.33, 0, 0.33, 0.67, 1], atol=0.005
+        make_config("rrs", num_critics=7, shift_range=1.0).reward_shifts, [-1, -0.67, -0.33, 0, 0.33, 0.67, 1],
+        atol=0.005
     )
     assert make_config("rrs", shifts=(-2.0, 3.0)).K == 2
 
@@ -129,7 +132,8 @@ def test_rrs_critic_k_target_uses_b_k():
     shifts = torch.tensor(a.reward_shifts)
     b = batch(K=1)
     raw = b.rewards[:, 0]
-    b = Batch(b.observations, b.actions, raw[:, None] + shifts[None, :], b.next_observations, b.terminations)  # collector's columns
+    b = Batch(b.observations, b.actions, raw[:, None] + shifts[None, :], b.next_observations,
+              b.terminations)  # collector's columns
     y = target(a, b)  # [K, B]
     with torch.no_grad():
         a_next = _hand_q(a.actor_target, 0, b.next_observations)
@@ -187,14 +191,16 @@ def test_member_slice_forward_matches_full_forward():
 def test_one_update_changes_every_trained_parameter(variant):
     a = agent(variant)
     b = batch(K=a.K, masks=a.bootstrapped)
-    before = {n: p.detach().clone() for n, p in [*a.actor.named_parameters(), *[("c." + n, p) for n, p in a.critic.named_parameters()]]}
+    before = {n: p.detach().clone() for n, p in [*a.actor.named_parameters(),
+                                                 *[("c." + n, p) for n, p in a.critic.named_parameters()]]}
     targets = [p.detach().clone() for p in [*a.actor_target.parameters(), *a.critic_target.parameters()]]
     a.update(b)
     a.update(b)  # policy_delay 2: the second update moves the actor and the targets
     after = {n: p for n, p in [*a.actor.named_parameters(), *[("c." + n, p) for n, p in a.critic.named_parameters()]]}
     for n, p in after.items():
         changed = (p.detach() != before[n]).flatten(1).any(1)  # per member
-        assert changed.all(), f"{variant}: parameter {n} unchanged for members {(~changed).nonzero().flatten().tolist()}"
+        assert changed.all(), \
+            f"{variant}: parameter {n} unchanged for members {(~changed).nonzero().flatten().tolist()}"
     for t0, t1 in zip(targets, [*a.actor_target.parameters(), *a.critic_target.parameters()]):
         assert (t0 != t1).any()
 
@@ -304,7 +310,8 @@ def test_state_dict_round_trip_continues_identically():
 
 
 def test_init_offsets_shift_both_twins_of_each_pair():
-    a, b = agent("rrs", seed=0), td3.make(make_config("rrs", **SMALL), SPACES, seed=0, init_offsets=torch.tensor([1.0, -2.0, 3.0]))
+    a, b = agent("rrs", seed=0), td3.make(make_config("rrs", **SMALL), SPACES, seed=0,
+                                          init_offsets=torch.tensor([1.0, -2.0, 3.0]))
     x = torch.randn(1, 4, 7).expand(6, -1, -1)
     diff = (b.critic(x) - a.critic(x))[..., 0]  # [2K, B]
     torch.testing.assert_close(diff, torch.tensor([1.0, -2.0, 3.0, 1.0, -2.0, 3.0])[:, None].expand(6, 4))

@@ -57,8 +57,10 @@ class TinyAgent:
         self.device = torch.device(device)
         o, a = spaces.obs_dim, spaces.action_dim
         self.max_action = spaces.max_action
-        self.actor = VectorizedMLP(o, config.hidden, a, members, member_generators(seed, members, shared=True, stream=0))
-        self.critic = VectorizedMLP(o + a, config.hidden, 1, members, member_generators(seed, members, shared=True, stream=1))
+        self.actor = VectorizedMLP(o, config.hidden, a, members,
+                                   member_generators(seed, members, shared=True, stream=0))
+        self.critic = VectorizedMLP(o + a, config.hidden, 1, members,
+                                    member_generators(seed, members, shared=True, stream=1))
         if init_offsets is not None:
             self.critic.add_output_bias(init_offsets)
         self.critic_target = copy.deepcopy(self.critic)
@@ -229,7 +231,8 @@ def test_offline_run_writes_one_record_per_member(data, tmp_path):
     assert [int(r["step"]) for r in rows] == [5, 10, 15, 20, 25, 30, 35, 40]
     assert {"actor_loss/m0", "actor_loss/m1", "critic_loss/mean", "q_mean", "updates_per_s"} <= set(rows[0])
     with open(tmp_path / "run" / "eval.csv") as f:
-        assert [(r["step"], r["policy"]) for r in csv.DictReader(f)] == [("20", "0"), ("20", "1"), ("40", "0"), ("40", "1")]
+        assert [(r["step"], r["policy"]) for r in csv.DictReader(f)] == [("20", "0"), ("20", "1"), ("40", "0"),
+                                                                         ("40", "1")]
     assert [s for s, _ in list_checkpoints(tmp_path / "run")] == [30, 40]  # keep_checkpoints=2
 
 
@@ -472,7 +475,8 @@ def test_trainer_config_hash_fields():
     assert "log_every" not in d and "checkpoint_every" not in d and d["steps"] == 10
     # the hash covers the batch size the run samples, which the algorithm config owns
     assert "batch_size" not in {f.name for f in dataclasses.fields(TrainerConfig)} and d["batch_size"] == 32
-    assert set(d) | set(TrainerConfig.BOOKKEEPING) == {f.name for f in dataclasses.fields(TrainerConfig)} | {"batch_size"}
+    fields = {f.name for f in dataclasses.fields(TrainerConfig)}
+    assert set(d) | set(TrainerConfig.BOOKKEEPING) == fields | {"batch_size"}
 
 
 def test_trainer_batch_size_is_the_runners_and_a_hand_driven_one_may_not_disagree(tmp_path):

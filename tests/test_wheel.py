@@ -30,7 +30,8 @@ DATA_PACKAGE = "offshift._datasets"
 def _datasets_files() -> set[str]:
     """Files of datasets/ relative to it: git's list in a checkout (local scratch files aside)."""
     try:
-        out = subprocess.run(["git", "-C", str(ROOT), "ls-files", "datasets"], capture_output=True, text=True, check=True)
+        out = subprocess.run(["git", "-C", str(ROOT), "ls-files", "datasets"], capture_output=True, text=True,
+                             check=True)
         files = {line.removeprefix("datasets/") for line in out.stdout.splitlines() if line}
     except (OSError, subprocess.CalledProcessError):
         files = set()
@@ -105,7 +106,8 @@ def test_installed_copy_of_the_data_comes_before_a_checkout(tmp_path):
 
 
 def _git(cwd: Path, *args: str) -> str:
-    cmd = ["git", "-C", str(cwd), "-c", "user.name=t", "-c", "user.email=t@example.invalid", "-c", "commit.gpgsign=false", *args]
+    cmd = ["git", "-C", str(cwd), "-c", "user.name=t", "-c", "user.email=t@example.invalid", "-c",
+           "commit.gpgsign=false", *args]
     return subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip()
 
 
@@ -140,7 +142,8 @@ def test_code_version_of_an_installed_copy_inside_another_repository(tmp_path):
 
 def test_built_wheel_carries_modules_data_and_entry_point(tmp_path):
     """Build the wheel from a copy of the sources (no network: the installed setuptools)."""
-    setuptools = pytest.importorskip("setuptools", reason="builds with the installed setuptools; .ci/run builds the wheel too")
+    setuptools = pytest.importorskip("setuptools", reason="builds with the installed setuptools; .ci/run "
+                                                          "builds the wheel too")
     needed = int(PYPROJECT["build-system"]["requires"][0].split(">=")[1].split(".")[0])
     if int(setuptools.__version__.split(".")[0]) < needed:
         pytest.skip(f"setuptools {setuptools.__version__} < {needed}; .ci/run builds the wheel with build isolation")
@@ -152,7 +155,8 @@ def test_built_wheel_carries_modules_data_and_entry_point(tmp_path):
     shutil.copytree(ROOT / "offshift", src / "offshift", ignore=ignore)
     shutil.copytree(ROOT / "datasets", src / "datasets", ignore=ignore)
     out = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-v", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"), str(src)],
+        [sys.executable, "-m", "pip", "wheel", "-v", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"),
+         str(src)],
         capture_output=True, text=True, timeout=300,
     )
     assert out.returncode == 0, out.stderr[-3000:]
