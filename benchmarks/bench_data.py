@@ -196,9 +196,9 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
         setup = uncache(root / did) if first else None
         if not first:
             load_minari(did)  # make sure the cache exists
-        t = best(lambda: load_minari(did), rep, setup)
-        t_rw = best(relabel_write(lambda: load_minari(did),
-                                  lambda d, p: save_minari(d, "bench/out-v0", data_format=fmt),
+        t = best(lambda did=did: load_minari(did), rep, setup)
+        t_rw = best(relabel_write(lambda did=did: load_minari(did),
+                                  lambda d, p, fmt=fmt: save_minari(d, "bench/out-v0", data_format=fmt),
                                   root / "bench/out-v0"), rep, setup)
         rows.append((name, t, t_rw))
 

@@ -98,7 +98,7 @@ def main() -> None:
         per_update[label] = time_updates(setups[label], args.updates, device)
 
     print(f"{'algorithm':<10} {'env':<16} {'batch':>5} {'updates/s':>10} {'env-steps/s':>12}")
-    for label, algo, env, _ in CASES:
+    for label, _algo, env, _ in CASES:
         s = setups[label]
         sps = 1.0 / time_env_steps(s, args.env_steps)
         print(f"{label:<10} {env:<16} {s.config.batch_size:>5} {1.0 / per_update[label]:>10.1f} {sps:>12.1f}")

@@ -169,9 +169,9 @@ def layer_violations(edges: list[Edge]) -> list[Edge]:
     """Rule 1: imports from the data layer to anything above it, and from the basement upwards."""
     bad = []
     for e in edges:
-        if in_data(e.source) and not (in_data(e.target) or e.target in BASEMENT):
-            bad.append(e)
-        elif e.source in BASEMENT and e.source != PACKAGE and e.target not in BASEMENT:
+        data_up = in_data(e.source) and not (in_data(e.target) or e.target in BASEMENT)
+        basement_up = e.source in BASEMENT and e.source != PACKAGE and e.target not in BASEMENT
+        if data_up or basement_up:
             bad.append(e)
     return bad
 
@@ -188,7 +188,8 @@ def report(root: Path) -> tuple[str, bool]:
     for module in sorted(files):
         targets = by_source.get(module, {})
         shown = ", ".join(t.removeprefix(PACKAGE + ".") + ("*" if fn else "") for t, fn in sorted(targets.items()))
-        lines.append(f"  {module.removeprefix(PACKAGE + '.') or PACKAGE:<24} {len(files[module].read_text().splitlines()):>5}  -> {shown or '-'}")
+        lines.append(f"  {module.removeprefix(PACKAGE + '.') or PACKAGE:<24} "
+                     f"{len(files[module].read_text().splitlines()):>5}  -> {shown or '-'}")
     module_cycles = cycles(graph(edges, module_level_only=True))
     all_cycles = cycles(graph(edges, module_level_only=False))
     lines.append(f"cycles among module-level imports: {len(module_cycles)}")

@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             for opt, tr in traces.items():
                 for row in zip(tr["step"], tr["batch_bonus"], tr["unseen_bonus"]):
                     wr.writerow([opt, *row])
-        meta = {"command": "python " + " ".join(["scripts/rnd_mechanism.py", *(argv if argv is not None else sys.argv[1:])]),
+        meta = {"command": "python " + " ".join(["scripts/rnd_mechanism.py",
+                                                 *(argv if argv is not None else sys.argv[1:])]),
                 "env": ENV, "steps": args.steps, "seed": args.seed, "rnd_width": w}
         (args.out / "rnd-bonus.json").write_text(json.dumps(meta, indent=2) + "\n")
         import matplotlib
