@@ -12,12 +12,23 @@ minibatch so that only the update is timed, for offshift and d3rlpy alike):
 3. the M=6 batched sweep against six single runs: seconds per 1000 updates of each and
    ``t(M=6) / t(M=1)`` (six shifts cost this many single runs' time; the goal at ``small``
    is <= 2);
-4. the analytic matmul FLOPs of one CQL update and the fraction of the peak it reaches;
-5. d3rlpy's updates/s at identical hyper-parameters and the speed-up, when d3rlpy can be
+4. the analytic matmul FLOPs of one BCQ and one CQL update (forward 2*m*n*k per product,
+   backward twice that: weight and input gradients, no input gradient where an input needs
+   none), at M=1 and M=--members, and the fraction of the peak offshift reaches; also the rate
+   of single-thread matmuls of the update's own shapes (``--shapes``);
+5. the JAX reference of ``bench_jax.py`` (when jax is importable: a benchmark-only extra,
+   ``pip install jax jaxlib``) at the small preset, side by side, and offshift's ratio to it;
+6. d3rlpy's updates/s at identical hyper-parameters and the speed-up, when d3rlpy can be
    imported here or by ``--d3rlpy-python`` (or $D3RLPY_PYTHON): d3rlpy is never a dependency
    of offshift; install it in a separate venv, e.g.
-   ``python3 -m venv /work/bench-venv && /work/bench-venv/bin/pip install torch==2.13.0 d3rlpy``.
+   ``python3 -m venv /work/bench-venv && /work/bench-venv/bin/pip install torch==2.13.0 d3rlpy``,
+   or into this venv without touching its torch: ``pip install --no-deps d3rlpy==2.8.1 &&
+   pip install tqdm h5py gym click structlog colorama dataclasses-json scikit-learn``
+   (d3rlpy 2.8.1 pins gymnasium==1.0.0, which --no-deps skips; its update path does not need it).
    Otherwise that part is skipped with a message.
+
+Every rate is printed with ``os.getloadavg()``: a figure taken at a load above ~1 on this
+two-core machine is a busy-machine figure, not one to quote.
 
 CQL is timed after its behaviour-cloning warm-up (``policy_eval_start=0``), the phase that
 costs the most and the one d3rlpy implements. Timings on a shared machine are noisy: re-run
@@ -32,36 +43,107 @@ import os
 import subprocess
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 OBS_DIM, ACT_DIM = 11, 3  # Hopper
 
 
 # -- timing -------------------------------------------------------------------------------
+CPU_WALL: list[float] = [1.0]  # the last measurement's CPU time / wall time (1.0: the process had its core)
+
+
 def rate(step: Callable[[int], Any], seconds: float, warmup: int = 3) -> float:
-    """Calls per second of ``step(i)`` over at least ``seconds`` (after ``warmup`` calls)."""
+    """Calls per second of ``step(i)`` over at least ``seconds`` (after ``warmup`` calls).
+
+    Also leaves the measurement's CPU/wall ratio in ``CPU_WALL[0]``: below ~0.95 the process
+    was descheduled (a busy machine), and ``rate / CPU_WALL[0]`` is the rate per CPU-second.
+    """
     for i in range(warmup):
         step(i)
-    n, start = 0, time.perf_counter()
+    n, start, c0 = 0, time.perf_counter(), time.process_time()
     while True:
         step(warmup + n)
         n += 1
         elapsed = time.perf_counter() - start
         if elapsed >= seconds and n >= 3:
+            CPU_WALL[0] = (time.process_time() - c0) / elapsed
             return n / elapsed
 
 
-def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
+def matmul_peaks(n: int = 2048, repeats: int = 8) -> tuple[float, float]:
+    """fp32 ``n^3`` matmul FLOP/s: (best by wall time, best by CPU time). One thread: on a busy
+    machine the CPU-time figure is the core's rate while the process ran.
+
+    Into a preallocated output: ``a @ b`` would allocate a fresh 16 MiB result per product,
+    which glibc maps and the product then page-faults in (measured here: ~100 GFLOP/s instead
+    of ~155, the allocator, not the core)."""
     import torch
 
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    best = float("inf")
+    a, b, out = torch.randn(n, n), torch.randn(n, n), torch.empty(n, n)
+    torch.mm(a, b, out=out)
+    best_w = best_c = float("inf")
     for _ in range(repeats):
-        t = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best
+        t, c = time.perf_counter(), time.process_time()
+        torch.mm(a, b, out=out)
+        best_w = min(best_w, time.perf_counter() - t)
+        best_c = min(best_c, time.process_time() - c)
+    return 2 * n**3 / best_w, 2 * n**3 / max(best_c, 1e-9)
+
+
+def matmul_peak(n: int = 2048, repeats: int = 8) -> float:
+    return matmul_peaks(n, repeats)[0]
+
+
+def pin_to_one_cpu(cpu: int | None = None) -> int:
+    """Pin this process, every thread it has and every thread it will start, to one CPU.
+
+    One thread means one core: jaxlib's CPU client runs the compiled update on worker threads
+    of its own (measured here: 1.2-1.3 CPU-seconds per second without the pin), which the XLA
+    flags do not stop. ``sched_setaffinity`` acts on one thread, so each thread is pinned.
+    Returns the CPU."""
+    cpus = sorted(os.sched_getaffinity(0))
+    cpu = cpus[-1] if cpu is None else cpu
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), {cpu})
+        except OSError:
+            pass
+    return cpu
+
+
+def load() -> str:
+    l1, l5, l15 = os.getloadavg()
+    return f"load {l1:.2f}/{l5:.2f}/{l15:.2f}"
+
+
+def shape_rates(repeats: int = 20) -> list[tuple[str, float]]:
+    """GFLOP/s-worth rates (FLOP/s) of single-thread matmuls of the small presets' own shapes."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    r = 256 * 31  # CQL small: 1 + 3K = 31 rows per state, B = 256
+    cases = [
+        ("CQL small critic rows fwd  bmm [2,7936,64]x[2,64,64]", (2, r, 64), (2, 64, 64)),
+        ("CQL small critic rows dW   bmm [2,64,7936]x[2,7936,64]", (2, 64, r), (2, r, 64)),
+        ("CQL small rows, 8 chunks   bmm [2,992,64]x[2,64,64]", (2, r // 8, 64), (2, 64, 64)),
+        ("CQL small rows M=6         bmm [12,7936,64]x[12,64,64]", (12, r, 64), (12, 64, 64)),
+        ("BCQ small target rows      bmm [2,1000,64]x[2,64,64]", (2, 1000, 64), (2, 64, 64)),
+        ("BCQ small VAE              bmm [1,1000,128]x[1,128,128]", (1, 1000, 128), (1, 128, 128)),
+        ("CQL paper critic rows fwd  bmm [2,7936,256]x[2,256,256]", (2, r, 256), (2, 256, 256)),
+    ]
+    out = []
+    for name, sa, sb in cases:
+        a, b = torch.randn(*sa, generator=g), torch.randn(*sb, generator=g)
+        o = torch.empty(sa[0], sa[1], sb[2])
+        torch.bmm(a, b, out=o)
+        best = float("inf")
+        for _ in range(repeats):
+            t = time.perf_counter()
+            torch.bmm(a, b, out=o)
+            best = min(best, time.perf_counter() - t)
+        out.append((name, 2 * sa[0] * sa[1] * sa[2] * sb[2] / best))
+    return out
 
 
 # -- offshift -----------------------------------------------------------------------------
@@ -119,27 +201,95 @@ def mlp_macs(sizes: list[int]) -> int:
     return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
 
-def cql_update_flops(preset: str, members: int = 1) -> float:
-    """Matmul FLOPs of one CQL update (2 per multiply-add; elementwise work not counted).
+def _passes(sizes: list[int], rows: int, *, weight_grads: bool, input_grads: bool, first_input_grad: bool) -> int:
+    """Matmul FLOPs of an MLP on ``rows`` rows: forward 2*rows*MACs; weight gradients as much
+    again; input gradients as much again, less the first layer's unless its input needs one."""
+    macs, first = mlp_macs(sizes), sizes[0] * sizes[1]
+    f = macs
+    if weight_grads:
+        f += macs
+    if input_grads:
+        f += macs - (0 if first_input_grad else first)
+    elif weight_grads:  # backprop through the hidden layers needs their input gradients
+        f += macs - first
+    return 2 * rows * f
 
-    forward: 2*rows*MACs; weight gradients: as much again; input gradients: as much again
-    except for a first layer whose input needs none.
-    """
+
+def cql_update_terms(preset: str, members: int = 1) -> dict[str, float]:
+    """Matmul FLOPs of one CQL update, term by term (2 per multiply-add; elementwise work not counted)."""
     from offshift.algos import cql
 
     cfg = cql.Config(**cql.PRESETS[preset])
-    b, k = cfg.batch_size, cfg.num_random
+    b, k, m = cfg.batch_size, cfg.num_random, members
     actor = [OBS_DIM, *cfg.actor_hidden, 2 * ACT_DIM]
     critic = [OBS_DIM + ACT_DIM, *cfg.critic_hidden, 1]
-    first = lambda s: s[0] * s[1]  # noqa: E731
-    f = 0.0
-    f += 2 * b * (3 * mlp_macs(actor) - first(actor))  # policy at s: forward + backward (no input grad)
-    f += 2 * b * mlp_macs(actor)  # policy at s': forward only
-    f += 2 * 2 * b * (2 * mlp_macs(critic))  # min(Q1,Q2)(s, a~): forward + input grads (detached weights)
-    f += 2 * 2 * b * mlp_macs(critic)  # target critics at (s', a')
-    rows = 2 * b * (1 + 3 * k)  # both critics at data + 3K sampled actions per state
-    f += 2 * rows * (3 * mlp_macs(critic) - first(critic))  # forward + weight grads + input grads
-    return f * members
+    fwd = dict(weight_grads=False, input_grads=False, first_input_grad=False)
+    return {
+        # policy at s: forward + weight grads (its input, the state, needs no gradient)
+        "policy at s (fwd+bwd)": m * _passes(actor, b, weight_grads=True, input_grads=False, first_input_grad=False),
+        "policy at s' (fwd)": m * _passes(actor, b, **fwd),
+        # min(Q1,Q2)(s, a~) through detached critic weights: forward + input gradients down to a~
+        "twin Q(s, a~) (fwd + dQ/da)": 2 * m * _passes(critic, b, weight_grads=False, input_grads=True,
+                                                      first_input_grad=True),
+        "target twin Q(s', a') (fwd)": 2 * m * _passes(critic, b, **fwd),
+        # both critics at the data action and 3K sampled actions per state: forward + weight grads
+        f"critic rows 2x{b}x(1+3*{k}) (fwd+bwd)": 2 * m * _passes(critic, b * (1 + 3 * k), weight_grads=True,
+                                                                  input_grads=False, first_input_grad=False),
+    }
+
+
+def cql_update_flops(preset: str, members: int = 1) -> float:
+    """Matmul FLOPs of one CQL update with ``members`` members (see :func:`cql_update_terms`)."""
+    return float(sum(cql_update_terms(preset, members).values()))
+
+
+def bcq_update_terms(preset: str, members: int = 1) -> dict[str, float]:
+    """Matmul FLOPs of one BCQ update, term by term; the VAE (and its decodes) are shared by the members."""
+    from offshift.algos import bcq
+
+    cfg = bcq.Config(**bcq.PRESETS[preset])
+    b, n, m = cfg.batch_size, cfg.num_sampled_actions, members
+    lat = cfg.latent_dim or 2 * ACT_DIM
+    enc = [OBS_DIM + ACT_DIM, *cfg.vae_hidden, 2 * lat]
+    dec = [OBS_DIM + lat, *cfg.vae_hidden, ACT_DIM]
+    actor = [OBS_DIM + ACT_DIM, *cfg.actor_hidden, ACT_DIM]
+    critic = [OBS_DIM + ACT_DIM, *cfg.critic_hidden, 1]
+    fwd = dict(weight_grads=False, input_grads=False, first_input_grad=False)
+    return {
+        "VAE encoder (fwd+bwd)": _passes(enc, b, weight_grads=True, input_grads=False, first_input_grad=False),
+        # the decoder's input z depends on the encoder: its first layer needs an input gradient too
+        "VAE decoder (fwd+bwd)": _passes(dec, b, weight_grads=True, input_grads=True, first_input_grad=True),
+        f"target decode {b}x{n} (fwd)": _passes(dec, b * n, **fwd),
+        f"target actor' {b}x{n} (fwd)": m * _passes(actor, b * n, **fwd),
+        f"target twin Q' {b}x{n} (fwd)": 2 * m * _passes(critic, b * n, **fwd),
+        "critic twin Q (fwd+bwd)": 2 * m * _passes(critic, b, weight_grads=True, input_grads=False,
+                                                   first_input_grad=False),
+        "actor decode (fwd)": _passes(dec, b, **fwd),
+        "actor (fwd+bwd)": m * _passes(actor, b, weight_grads=True, input_grads=False, first_input_grad=False),
+        "Q1 at actor's action (fwd + dQ/da)": m * _passes(critic, b, weight_grads=False, input_grads=True,
+                                                         first_input_grad=True),
+    }
+
+
+def update_flops(algo: str, preset: str, members: int = 1) -> float:
+    terms = {"cql": cql_update_terms, "bcq": bcq_update_terms}[algo](preset, members)
+    return float(sum(terms.values()))
+
+
+def jax_rates(members: list[int], seconds: float, variant: str) -> dict[str, tuple[float, float]] | str:
+    """``{"bcq/small/M=1": (ups, cpu/wall), ...}`` from bench_jax's reference (one thread), or why there are none."""
+    if "jax" in sys.modules:
+        return "jax was imported before its XLA_FLAGS could be set"
+    try:
+        import bench_jax as BJ  # sets XLA_FLAGS (one thread) before it imports jax
+    except ImportError:
+        return "jax is not importable here (benchmark-only extra: pip install jax jaxlib)"
+
+    out = {}
+    for algo in ("bcq", "cql"):
+        for m in members:
+            out[f"{algo}/small/M={m}"] = BJ.jax_meter(algo, m, variant).measure(seconds)
+    return out
 
 
 # -- d3rlpy (runs wherever d3rlpy is importable; imports nothing from offshift) ----------------
@@ -156,7 +306,9 @@ def d3rlpy_rate(algo: str, preset: str, seconds: float) -> float:
             actor_encoder_factory=VectorEncoderFactory(hidden_units=h["actor"]),
             critic_encoder_factory=VectorEncoderFactory(hidden_units=h["critic"]),
             actor_learning_rate=1e-4, critic_learning_rate=3e-4, temp_learning_rate=1e-4,
-            alpha_learning_rate=0.0,  # fixed conservative weight (no Lagrange), as offshift's default
+            # Lagrange on, as offshift's paper and small presets: d3rlpy's alpha' multiplies
+            # w*(gap - threshold), offshift's (w*gap - 5): threshold 5/w is the same condition
+            alpha_learning_rate=3e-4, initial_alpha=1.0, alpha_threshold=5.0 / 5.0,
             conservative_weight=5.0, n_action_samples=10, batch_size=b, gamma=0.99, tau=5e-3,
         )
     else:
@@ -190,7 +342,7 @@ def d3rlpy_rate(algo: str, preset: str, seconds: float) -> float:
 
 def d3rlpy_rates(args: argparse.Namespace) -> dict[str, float] | str:
     """``{"bcq/paper": ups, ...}`` or the reason there are none."""
-    keys = [f"{a}/{p}" for a in ("bcq", "cql") for p in ("paper", "small")]
+    keys = [f"{a}/{p}" for a in ("bcq", "cql") for p in args.presets.split(",")]
     try:
         import d3rlpy  # noqa: F401
 
@@ -202,7 +354,7 @@ def d3rlpy_rates(args: argparse.Namespace) -> dict[str, float] | str:
         return ("d3rlpy is not importable here; pass --d3rlpy-python PATH (a venv with torch and d3rlpy, "
                 "e.g. python3 -m venv /work/bench-venv && /work/bench-venv/bin/pip install torch==2.13.0 d3rlpy)")
     cmd = [python, os.path.abspath(__file__), "--d3rlpy-worker", "--threads", str(args.threads),
-           "--seconds", str(args.seconds)]
+           "--seconds", str(args.seconds), "--presets", args.presets]
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=1800)
     except (OSError, subprocess.SubprocessError) as e:
@@ -218,46 +370,91 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seconds", type=float, default=2.0, help="minimum time per measurement")
     p.add_argument("--members", type=int, default=6, help="sweep size for the batched-vs-single comparison")
     p.add_argument("--compile", action="store_true", help="also time offshift with compile=True")
+    p.add_argument("--presets", default="paper,small", help="comma-separated presets to time")
+    p.add_argument("--shapes", action="store_true", help="also time matmuls of the small presets' own shapes")
+    p.add_argument("--skip-jax", action="store_true")
+    p.add_argument("--jax-variant", default="s-c32", help="bench_jax's CQL critic variant (see bench_jax.py)")
     p.add_argument("--skip-d3rlpy", action="store_true")
     p.add_argument("--d3rlpy-python", default=None, help="python of a venv with d3rlpy (else $D3RLPY_PYTHON)")
     p.add_argument("--d3rlpy-worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--no-pin", action="store_true", help="with --threads 1, do not pin the process to one CPU")
     args = p.parse_args(argv)
+    presets = args.presets.split(",")
+    pinned = pin_to_one_cpu() if args.threads == 1 and not args.no_pin else None
 
     import torch
 
     torch.set_num_threads(args.threads)
     if args.d3rlpy_worker:
-        keys = [f"{a}/{p_}" for a in ("bcq", "cql") for p_ in ("paper", "small")]
+        keys = [f"{a}/{p_}" for a in ("bcq", "cql") for p_ in presets]
         print(json.dumps({k: d3rlpy_rate(*k.split("/"), args.seconds) for k in keys}))
         return
 
     print(f"torch {torch.__version__}, {args.threads} thread(s), {args.seconds:g} s per measurement, "
-          f"Hopper-sized data (obs {OBS_DIM}, action {ACT_DIM})")
-    peak = matmul_peak()
-    print(f"fp32 matmul peak (2048^3): {peak / 1e9:.1f} GFLOP/s\n")
+          f"Hopper-sized data (obs {OBS_DIM}, action {ACT_DIM}); {os.cpu_count()} cpus, "
+          + (f"pinned to cpu {pinned}" if pinned is not None else "not pinned") + f", {load()}")
+    peak, peak_cpu = matmul_peaks()
+    print(f"fp32 matmul peak (2048^3, best of 8): {peak / 1e9:.1f} GFLOP/s by wall time, "
+          f"{peak_cpu / 1e9:.1f} per CPU-second   [{load()}]")
+    if args.shapes:
+        for name, r in shape_rates():
+            print(f"  {name}: {r / 1e9:6.1f} GFLOP/s ({100 * r / peak:3.0f}% of the 2048^3 peak)")
+        print(f"  [{load()}]")
+    print()
 
     ours: dict[str, float] = {}
-    print(f"{'algo/preset':<12} {'upd/s M=1':>10} {f'upd/s M={args.members}':>11} "
-          f"{'s/1k upd M=1':>13} {f's/1k M={args.members}':>10} {f'{args.members} singles':>10} "
-          f"{'t(M)/t(1)':>10} {f't(M)/{args.members}t(1)':>11}")
+    ours_cpu: dict[str, float] = {}  # per CPU-second
+    mm = args.members
+    print(f"{'algo/preset':<12} {'upd/s M=1':>10} {f'upd/s M={mm}':>11} "
+          f"{'s/1k upd M=1':>13} {f's/1k M={mm}':>10} {f'{mm} singles':>10} "
+          f"{'t(M)/t(1)':>10} {f't(M)/{mm}t(1)':>11}")
     for algo in ("bcq", "cql"):
-        for preset in ("paper", "small"):
+        for preset in presets:
             key = f"{algo}/{preset}"
             r1 = ours[key] = offshift_rate(algo, preset, 1, args.seconds)
-            rm = offshift_rate(algo, preset, args.members, args.seconds)
+            c1 = CPU_WALL[0]
+            rm = ours[f"{key}/M={mm}"] = offshift_rate(algo, preset, mm, args.seconds)
+            cm = CPU_WALL[0]
+            ours_cpu[key], ours_cpu[f"{key}/M={mm}"] = r1 / c1, rm / cm
             t1, tm = 1000 / r1, 1000 / rm
-            print(f"{key:<12} {r1:>10.1f} {rm:>11.1f} {t1:>13.2f} {tm:>10.2f} {args.members * t1:>10.2f} "
-                  f"{tm / t1:>10.2f} {tm / (args.members * t1):>11.2f}")
+            print(f"{key:<12} {r1:>10.1f} {rm:>11.1f} {t1:>13.2f} {tm:>10.2f} {mm * t1:>10.2f} "
+                  f"{tm / t1:>10.2f} {tm / (mm * t1):>11.2f}   [cpu/wall {c1:.2f}, {cm:.2f}; {load()}]")
             if args.compile:
                 rc = offshift_rate(algo, preset, 1, args.seconds, compile=True)
-                print(f"{'':<12} compile=True: {rc:.1f} upd/s (M=1), x{rc / r1:.2f} vs eager")
+                print(f"{'':<12} compile=True: {rc:.1f} upd/s (M=1), x{rc / r1:.2f} vs eager   [{load()}]")
+
+    print("\nanalytic matmul FLOPs per update (fwd 2mnk, bwd 2x) and offshift's fraction of the 2048^3 peak "
+          "(by wall time; and per CPU-second against the per-CPU-second peak, the figure a busy machine keeps):")
+    for algo in ("bcq", "cql"):
+        for preset in presets:
+            for m, key in ((1, f"{algo}/{preset}"), (mm, f"{algo}/{preset}/M={mm}")):
+                f = update_flops(algo, preset, m)
+                achieved = f * ours[key]
+                print(f"  {algo.upper()} {preset:<5} M={m}: {f / 1e9:6.3f} GFLOP -> {achieved / 1e9:6.1f} GFLOP/s = "
+                      f"{100 * achieved / peak:4.1f}% of peak; "
+                      f"per CPU-second {100 * f * ours_cpu[key] / peak_cpu:4.1f}%")
+    terms = cql_update_terms("small")
+    tot = sum(terms.values())
+    print("  CQL small M=1 by term: "
+          + "; ".join(f"{k} {v / 1e6:.1f} M ({100 * v / tot:.0f}%)" for k, v in terms.items()))
 
     print()
-    for preset in ("paper", "small"):
-        f = cql_update_flops(preset)
-        achieved = f * ours[f"cql/{preset}"]
-        print(f"CQL {preset}: {f / 1e9:.2f} GFLOP (matmul) per update -> {achieved / 1e9:.1f} GFLOP/s = "
-              f"{100 * achieved / peak:.0f}% of the measured peak")
+    if args.skip_jax or "small" not in presets:
+        print("JAX reference skipped")
+    else:
+        theirs_j = jax_rates([1, mm], args.seconds, args.jax_variant)
+        if isinstance(theirs_j, str):
+            print(f"JAX reference skipped: {theirs_j}")
+        else:
+            print(f"JAX reference (benchmarks/bench_jax.py, CQL variant {args.jax_variant}, one thread):")
+            for key, (r, c) in theirs_j.items():
+                algo, preset, mtag = key.split("/")
+                ok_key = f"{algo}/{preset}" + ("" if mtag == "M=1" else f"/{mtag}")
+                ok = ours[ok_key]
+                f = update_flops(algo, preset, int(mtag[2:]))
+                print(f"  {key:<15} JAX {r:7.1f} upd/s ({100 * f * r / peak:4.1f}% of peak)   offshift {ok:7.1f}   "
+                      f"offshift/JAX x{ok / r:.2f}; per CPU-second x{ours_cpu[ok_key] / (r / c):.2f}   "
+                      f"[cpu/wall {c:.2f}; {load()}]")
 
     print()
     if args.skip_d3rlpy:
@@ -267,9 +464,15 @@ def main(argv: list[str] | None = None) -> None:
     if isinstance(theirs, str):
         print(f"d3rlpy comparison skipped: {theirs}")
         return
-    print("d3rlpy 2.x at identical hyper-parameters (same nets, batch, 10 sampled actions, no Lagrange):")
+    try:
+        from d3rlpy import __version__ as d3_version
+    except ImportError:
+        d3_version = "(other venv)"
+    print(f"d3rlpy {d3_version} at identical hyper-parameters "
+          "(same nets, batch, 10 sampled actions; CQL with Lagrange, as offshift's presets):")
     for key, r in theirs.items():
-        print(f"  {key:<12} d3rlpy {r:7.1f} upd/s   offshift {ours[key]:7.1f} upd/s   speed-up x{ours[key] / r:.2f}")
+        print(f"  {key:<12} d3rlpy {r:7.1f} upd/s   offshift {ours[key]:7.1f} upd/s   speed-up x{ours[key] / r:.2f}"
+              f"   [{load()}]")
 
 
 if __name__ == "__main__":
