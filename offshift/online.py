@@ -28,6 +28,14 @@ state and the actions of the unfinished episode; loading resets that episode wit
 seed and replays the actions (the supported envs are deterministic given seed and
 actions), then checks that the replay reached the saved observation.
 
+With a recorder (``offshift online --record-replay``: a
+:class:`offshift.data.replay_log.ReplayLogWriter` under ``RUN/replay/``) the collector also
+appends every raw transition -- ``(s, a, r, s', terminated, truncated)``, the env's reward
+before any shift or bonus -- and each episode's reset seed; :meth:`Collector.state_dict`,
+which the Trainer calls at every checkpoint, flushes it, so a checkpoint at env step N has a
+recorded prefix of N steps, and :meth:`Collector.load_state_dict` cuts the recording back to
+the checkpoint's step count. Replay datasets are read from it (:mod:`offshift.collect.replay`).
+
 :func:`build` wires algorithm + env + collector + buffer; :func:`train_online` runs it on
 the Trainer (checkpoints, resume, evaluation of the raw task return, run records).
 """
@@ -50,6 +58,7 @@ from offshift.algos.base import OnlineAgent
 from offshift.algos.registry import Spaces, make_config
 from offshift.algos.registry import spec as algorithm_spec
 from offshift.buffer import Buffer, check_memory, memory_estimate
+from offshift.data.replay_log import ReplayLogWriter
 from offshift.envs import env_spaces, make_env
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.relabel import check_shift_args, shifted_rewards
@@ -108,6 +117,8 @@ class Collector:
         self._obs: np.ndarray | None = None
         self._ep_return = 0.0
         self._ep_actions: list[np.ndarray] = []
+        self.recorder: ReplayLogWriter | None = None
+        """Where raw transitions are recorded (``--record-replay``); None records nothing."""
 
     # -- helpers ------------------------------------------------------------------------
     def episode_seed(self, episode: int) -> int:
@@ -190,7 +201,12 @@ class Collector:
         finished: list[EpisodeStats] = []
         shifts = tuple(agent.reward_shifts)
         for _ in range(int(steps)):
-            obs = self._obs if self._obs is not None else self._reset()
+            if self._obs is None:
+                obs = self._reset()
+                if self.recorder is not None:
+                    self.recorder.start_episode(self.episodes, self.episode_seed(self.episodes))
+            else:
+                obs = self._obs
             if self.steps < self.random_steps:
                 action = self._random_action()
             else:
@@ -210,6 +226,8 @@ class Collector:
             rewards = self.reward_row(float(reward), terminal, shifts)
             rewards = rewards + np.float32(agent.insert_bonus(torch.from_numpy(obs), torch.from_numpy(next_obs)))
             buffer.add(obs, action, rewards, next_obs, terminal, mask)
+            if self.recorder is not None:  # raw: the env's reward and its own terminated/truncated
+                self.recorder.add(obs, action, float(reward), next_obs, bool(terminated), bool(truncated))
             self.steps += 1
             self._ep_return += float(reward)
             self._ep_actions.append(action)
@@ -224,7 +242,16 @@ class Collector:
         return finished
 
     def state_dict(self) -> dict[str, Any]:
-        """Counters, generator state, and the unfinished episode (its actions and observation)."""
+        """Counters, generator state, and the unfinished episode (its actions and observation).
+
+        The Trainer calls this at each checkpoint, before writing it; a recorder is flushed here,
+        so the recording on disk is never behind a checkpoint (ahead of one only if its write
+        then failed: resuming cuts the recording back)."""
+        if self.recorder is not None:
+            if self.recorder.steps != self.steps:
+                raise CheckpointError(f"{self.recorder.log.folder}: the recording holds {self.recorder.steps} "
+                                      f"env steps, the collector took {self.steps}")
+            self.recorder.flush()
         partial = self._obs is not None
         return {
             "steps": self.steps,
@@ -239,6 +266,8 @@ class Collector:
         self.steps = int(state["steps"])
         self.episodes = int(state["episodes"])
         self.rng.bit_generator.state = state["rng"]
+        if self.recorder is not None:
+            self._cut_recording()
         self._obs = None
         self._ep_return, self._ep_actions = 0.0, []
         actions = state.get("episode_actions")
@@ -263,6 +292,16 @@ class Collector:
             )
         self._obs, self._ep_return = obs, ret
         self._ep_actions = [np.asarray(a) for a in actions.numpy()]
+
+    def _cut_recording(self) -> None:
+        assert self.recorder is not None
+        try:
+            log = self.recorder.cut(self.steps)
+        except DatasetError as exc:
+            raise CheckpointError(f"{exc}; resume without --record-replay, or start a fresh run to record") from None
+        if log.episodes != self.episodes:
+            raise CheckpointError(f"{log.folder}: the recording's first {self.steps} env steps finish {log.episodes} "
+                                  f"episodes, the checkpoint's collector {self.episodes}")
 
     def close(self) -> None:
         self.env.close()
@@ -342,6 +381,9 @@ class OnlineRunConfig:
     """Replay capacity; None = the algorithm's."""
     timeouts_as_terminals: bool = False
     """Store a time-limit truncation as a terminal (old gym's ``done``, the release's behaviour)."""
+    record_replay: bool = False
+    """Record every raw transition under ``OUT/replay/`` (:mod:`offshift.data.replay_log`), the
+    source of replay datasets; changes no number of the run, so it is not part of its keys."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.steps, int) or self.steps < 1:
@@ -459,8 +501,20 @@ def train_online(
             "start_steps": int(setup.config.start_steps),
             "train_frequency": int(setup.config.train_frequency),
             "timeouts_as_terminals": run.timeouts_as_terminals,
+            **({"record_replay": True} if run.record_replay else {}),  # only when set: older records stay
         },
     )
+    replay_dir = os.path.join(out_dir, "replay")
+    if run.record_replay:
+        setup.collector.recorder = ReplayLogWriter(
+            replay_dir, env_id=run.env_id, env_kwargs=run.env_kwargs, seed=run.seed, algorithm=run.algo,
+            buffer_size=setup.buffer.capacity, env_steps_per_step=tcfg.env_steps_per_step,
+        )
+    elif resume and os.path.isdir(replay_dir):
+        import sys
+
+        print(f"offshift: {replay_dir} holds a replay recording; without --record-replay it stops at the "
+              "checkpoint this run resumes from", file=sys.stderr)
     encoding = setup.collector.minigrid_obs
     eval_env: Any = (
         run.env_id if encoding == "scaled" else functools.partial(make_env, run.env_id, minigrid_obs=encoding)

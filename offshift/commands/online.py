@@ -15,7 +15,8 @@ field of its name; the algorithm's Config refuses a field it does not use.
 ``--steps`` counts environment steps. Training runs on the shared Trainer (checkpoints,
 ``--resume``, progress bar, CSV logs); evaluation scores the raw task return of the
 deterministic policy in the default env (no shift, no intrinsic bonus, no ``--env-kwarg``);
-one run record is written under ``OUT/records/``.
+one run record is written under ``OUT/records/``. ``--record-replay`` also records every raw
+transition under ``OUT/replay/`` (:mod:`offshift.data.replay_log`), what replay cards are read from.
 """
 
 from __future__ import annotations
@@ -77,6 +78,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--timeouts-as-terminals", action="store_true",
                    help="store a time-limit truncation as a terminal (old gym's done, as the authors' release did); "
                         "default: truncations bootstrap")
+    p.add_argument("--record-replay", action="store_true",
+                   help="record every raw transition (and each episode's reset seed) under OUT/replay/, flushed at "
+                        "each checkpoint: the source of replay (medium-replay) datasets; changes no result")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--eval-every", type=int, default=5000, help="env steps between evaluations (0 = only at the end)")
     p.add_argument("--eval-episodes", type=int, default=10)
@@ -124,6 +128,7 @@ def build_run(args: argparse.Namespace) -> Any:
         device=args.device,
         buffer_size=args.buffer_size,
         timeouts_as_terminals=args.timeouts_as_terminals,
+        record_replay=args.record_replay,
     )
 
 
