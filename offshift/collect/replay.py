@@ -1,13 +1,22 @@
-"""A replay card's data: the replay buffer of an ``offshift online`` run, from one of its checkpoints.
+"""A replay card's data: the replay buffer of an ``offshift online`` run up to one of its checkpoints.
 
-This is the one dataset maker that reads another floor's files: the checkpoint the Trainer
-writes (its format tag, the buffer's and the collector's state, the episode log) and the run
-record next to it (env, seed, reward shifts). It lives above the trainer for that reason.
+Read from the run's replay recording (``offshift online --record-replay``: ``RUN/replay/``,
+format :mod:`offshift.data.replay_log`) when it has one that covers the checkpoint: raw
+transitions, rewards, terminations, truncations and reset seeds as the run recorded them,
+with no torch and nothing of the trainer's. The card's ``run_checkpoint`` then only names
+the step (``step_N.pt``: N trainer steps).
+
+Runs without a recording (older runs, the shipped medium-replay cards among them) are read
+by the fallback, :func:`replay_from_checkpoint`: the checkpoint the Trainer writes (its
+format tag, the buffer's and the collector's state, the episode log) and the run record next
+to it (env, seed, reward shifts, undone). Both give the same dataset for the same run and
+step (a test holds them to it, transition for transition).
 """
 
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -18,12 +27,111 @@ from offshift.collect.common import SELECT, EpisodeLists, card_meta, part_rng, v
 from offshift.data._minari_compat import serialize_space
 from offshift.data.cards import DatasetCard
 from offshift.data.minari_layout import flatten_episodes
+from offshift.data.replay_log import FORMAT as RECORDING_FORMAT
+from offshift.data.replay_log import ReplayLog, has_recording, read_manifest, read_steps
 from offshift.data.transitions import Transitions
 from offshift.errors import CheckpointError, DatasetError
 
+_CHECKPOINT_NAME = re.compile(r"step_(\d+)\.pt")
+
 
 def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] | None = None) -> Transitions:
+    """The replay buffer of an ``offshift online`` run up to ``checkpoint`` (default: the card's).
+
+    From the run's recording (``RUN/replay/`` beside ``RUN/checkpoints/``) when there is one that
+    covers the checkpoint's step, else from the checkpoint itself (:func:`replay_from_checkpoint`,
+    the fallback for runs made without ``--record-replay``). A damaged recording is a
+    :class:`DatasetError` naming the file and field, never a silent fallback.
+    """
+    path = Path(checkpoint).expanduser() if checkpoint is not None else card.checkpoint_path
+    assert path is not None
+    folder = path.parent.parent / "replay"
+    named = _CHECKPOINT_NAME.fullmatch(path.name)
+    if named is not None and has_recording(folder):
+        log = read_manifest(folder)
+        env_steps = int(named.group(1)) * log.env_steps_per_step
+        if env_steps <= log.steps:
+            return replay_from_recording(card, log, env_steps, checkpoint=path)
+    return replay_from_checkpoint(card, checkpoint=path)
+
+
+def replay_from_recording(card: DatasetCard, log: ReplayLog, env_steps: int, *, checkpoint: Path) -> Transitions:
+    """The first ``env_steps`` recorded steps of a run, as the run's buffer held them at that step.
+
+    The buffer is a ring of ``buffer_size`` rows: once ``env_steps`` exceeds it, the episodes
+    that started before step ``env_steps - buffer_size`` are dropped (partly overwritten), as
+    the checkpoint path drops them. Rewards are the recorded raw rewards (float32); an episode
+    ends terminated as recorded, else truncated -- a time limit, the run's step, or the
+    card's cut. Checked, or :class:`DatasetError`: episodes are contiguous and end exactly
+    where the next starts, and ``next_obs[t] == obs[t+1]`` inside each.
+    """
+    where = str(card.path or card.name)
+    manifest = log.folder / "manifest.json"
+    if log.env_id != card.env_id:
+        raise DatasetError(f"{where}: field 'env_id' is {card.env_id} but the run recorded in {manifest} trained on "
+                           f"{log.env_id}")
+    data = read_steps(log, env_steps)
+    T = env_steps
+    starts = data["episode_start"]
+    if starts.size == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or \
+            not np.array_equal(data["episode_index"], np.arange(starts.size)):
+        raise DatasetError(f"{manifest}: fields 'episode_index'/'episode_start' of its parts are not one episode "
+                           "after another from step 0")
+    done = data["terminations"] | data["truncations"]
+    ends = np.r_[starts[1:], T]
+    all_lengths = ends - starts
+    finished = done[ends - 1]
+    if not finished[:-1].all() or int(done.sum()) != int(finished.sum()):
+        raise DatasetError(f"{manifest}: episode ends (terminations/truncations) disagree with its episode starts")
+    offset = max(0, T - log.buffer_size)  # env step of the oldest row the ring still held
+    keep = starts >= offset
+    dropped = int(np.sum(~keep & (ends > offset)))
+    chosen, cut_ep, excess, want = _select(card, where, all_lengths, keep, f"the recording in {log.folder}")
+
+    eps = EpisodeLists()
+    for e in chosen:
+        e = int(e)
+        n = int(all_lengths[e]) - (excess if e == cut_ep else 0)
+        rows = starts[e] + np.arange(n)
+        o, o2, te = data["observations"][rows], data["next_observations"][rows], data["terminations"][rows]
+        if not np.array_equal(o2[:-1], o[1:]):
+            raise DatasetError(f"{manifest}: episode {e} is misaligned in the recording (next_obs[t] != obs[t+1])")
+        tr = np.zeros(n, dtype=bool)
+        tr[-1] = not te[-1]  # ended without terminating: a time limit, the run's step, or our cut
+        eps.add(np.concatenate([o, o2[-1:]]), data["actions"][rows], data["rewards"][rows].astype(np.float32),
+                te.copy(), tr, {"seed": int(data["episode_seed"][e]), "run_episode": e})
+
+    step = {
+        "op": "replay",
+        "card": card.name,
+        "env_id": card.env_id,
+        "checkpoint": str(checkpoint),
+        "recording": str(log.folder),
+        "recording_format": RECORDING_FORMAT,
+        "checkpoint_step": env_steps // log.env_steps_per_step,
+        "run_algorithm": log.algorithm,
+        "run_seed": log.seed,
+        "run_env_kwargs": dict(log.env_kwargs),
+        "run_env_steps": env_steps,
+        "rewards_exact": True,
+        "train_command": card.train_command,
+        "select": card.replay_select,
+        "seed": card.seed,
+        "transitions": want,
+        "dropped_leading_episodes": dropped,
+        "offshift_version": __version__,
+        **versions(),
+    }
+    return _assemble(card, where, eps, data["observations"].shape[1:], step, log.algorithm, log.seed, env_steps,
+                     "the recording's")
+
+
+def replay_from_checkpoint(card: DatasetCard, *, checkpoint: str | os.PathLike[str] | None = None) -> Transitions:
     """The replay buffer of an ``offshift online`` run, read from one of its checkpoints.
+
+    The fallback for runs without a replay recording (made before ``--record-replay``, or
+    without it; the shipped medium-replay cards were made this way): it reads the trainer's
+    checkpoint internals and undoes the run's reward shifts.
 
     What the checkpoint holds (:meth:`offshift.buffer.Buffer.state_dict`,
     :meth:`offshift.online.Collector.state_dict`, the Trainer's state): the buffer rows
@@ -53,7 +161,6 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
 
     import torch
 
-    from offshift.envs import make_env
     from offshift.online import _RESET_STREAM
     from offshift.trainer import CHECKPOINT_FORMAT
 
@@ -136,22 +243,7 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
         raw = ((raw.astype(np.float64) - shifts[m]) / scale).astype(np.float32)
 
     # -- selection --------------------------------------------------------------------------------
-    ep_idx = np.flatnonzero(keep)
-    available = int(all_lengths[ep_idx].sum())
-    want = available if card.transitions is None else int(card.transitions)
-    if available == 0:
-        raise DatasetError(f"{path}: the buffer holds no whole episode")
-    if want > available:
-        raise DatasetError(f"{where}: field 'transitions' is {want} but the buffer at {path} holds {available} "
-                           "transitions in whole episodes")
-    if card.replay_select == "episodes":
-        drawn = part_rng(card.seed, SELECT, 0).permutation(ep_idx)
-        take = np.searchsorted(np.cumsum(all_lengths[drawn]), want) + 1
-        chosen, cut_ep = np.sort(drawn[:take]), int(drawn[take - 1])
-    else:
-        take = np.searchsorted(np.cumsum(all_lengths[ep_idx]), want) + 1
-        chosen, cut_ep = ep_idx[:take], int(ep_idx[take - 1])
-    excess = int(all_lengths[chosen].sum()) - want
+    chosen, cut_ep, excess, want = _select(card, where, all_lengths, keep, f"the buffer at {path}", path)
 
     seed = int(record.get("seed", 0))
     eps = EpisodeLists()
@@ -177,26 +269,6 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
         eps.add(np.concatenate([o, o2[-1:]]), data["actions"][rows], r.astype(np.float32), te, tr,
                 {"seed": ep_seed, "run_episode": e})
 
-    env = make_env(card.env_id)
-    try:
-        obs_space, act_space = env.observation_space, env.action_space
-        env_spec = env.spec.to_json() if env.spec is not None else None
-    finally:
-        env.close()
-    from gymnasium import spaces
-
-    if not isinstance(obs_space, spaces.Box):
-        raise DatasetError(f"{where}: {card.env_id} observations are {obs_space}; a replay dataset needs a Box")
-    if tuple(obs_space.shape) != tuple(data["observations"].shape[1:]):
-        raise DatasetError(f"{where}: {card.env_id} observations are {obs_space.shape}, the buffer's "
-                           f"{data['observations'].shape[1:]}")
-    # Any, not np.ndarray: mypy checks validated(**arrays) against its allow_nonfinite too
-    arrays: dict[str, Any] = flatten_episodes(eps.O, eps.A, eps.R, eps.TE, eps.TR)
-    if act_space.dtype is not None and not np.issubdtype(arrays["actions"].dtype, np.integer):
-        arrays["actions"] = arrays["actions"].astype(act_space.dtype)
-
-    f32 = np.dtype(np.float32)
-    stored_obs_space = spaces.Box(obs_space.low.astype(f32), obs_space.high.astype(f32), dtype=f32)
     step = {
         "op": "replay",
         "card": card.name,
@@ -218,12 +290,62 @@ def replay_transitions(card: DatasetCard, *, checkpoint: str | os.PathLike[str] 
         "offshift_version": __version__,
         **versions(),
     }
+    return _assemble(card, where, eps, data["observations"].shape[1:], step, record.get("algorithm"), seed, steps,
+                     "the buffer's")
+
+
+def _select(card: DatasetCard, where: str, all_lengths: np.ndarray, keep: np.ndarray, source: str,
+            path: Path | None = None) -> tuple[np.ndarray, int, int, int]:
+    """The card's choice of episodes among those kept: ``(chosen, cut episode, rows cut from it, transitions)``."""
+    ep_idx = np.flatnonzero(keep)
+    available = int(all_lengths[ep_idx].sum())
+    want = available if card.transitions is None else int(card.transitions)
+    if available == 0:
+        raise DatasetError(f"{path if path is not None else source}: the buffer holds no whole episode")
+    if want > available:
+        raise DatasetError(f"{where}: field 'transitions' is {want} but {source} holds {available} "
+                           "transitions in whole episodes")
+    if card.replay_select == "episodes":
+        drawn = part_rng(card.seed, SELECT, 0).permutation(ep_idx)
+        take = np.searchsorted(np.cumsum(all_lengths[drawn]), want) + 1
+        chosen, cut_ep = np.sort(drawn[:take]), int(drawn[take - 1])
+    else:
+        take = np.searchsorted(np.cumsum(all_lengths[ep_idx]), want) + 1
+        chosen, cut_ep = ep_idx[:take], int(ep_idx[take - 1])
+    excess = int(all_lengths[chosen].sum()) - want
+    return chosen, cut_ep, excess, want
+
+
+def _assemble(card: DatasetCard, where: str, eps: EpisodeLists, obs_shape: tuple[int, ...], step: dict[str, Any],
+              algorithm: Any, seed: int, steps: int, whose: str) -> Transitions:
+    """Check the env's spaces against the data, then flatten the episodes into a validated dataset."""
+    from offshift.envs import make_env
+
+    env = make_env(card.env_id)
+    try:
+        obs_space, act_space = env.observation_space, env.action_space
+        env_spec = env.spec.to_json() if env.spec is not None else None
+    finally:
+        env.close()
+    from gymnasium import spaces
+
+    if not isinstance(obs_space, spaces.Box):
+        raise DatasetError(f"{where}: {card.env_id} observations are {obs_space}; a replay dataset needs a Box")
+    if tuple(obs_space.shape) != tuple(obs_shape):
+        raise DatasetError(f"{where}: {card.env_id} observations are {obs_space.shape}, {whose} {tuple(obs_shape)}")
+    # Any, not np.ndarray: mypy checks validated(**arrays) against its allow_nonfinite too
+    arrays: dict[str, Any] = flatten_episodes(eps.O, eps.A, eps.R, eps.TE, eps.TR)
+    if act_space.dtype is not None and not np.issubdtype(arrays["actions"].dtype, np.integer):
+        arrays["actions"] = arrays["actions"].astype(act_space.dtype)
+
+    f32 = np.dtype(np.float32)
+    stored_obs_space = spaces.Box(obs_space.low.astype(f32), obs_space.high.astype(f32), dtype=f32)
     meta = card_meta(
         card, env_spec, serialize_space(stored_obs_space), serialize_space(act_space), step,
         {
             "episodes": eps.meta,
             "minari_metadata": {
-                "algorithm_name": f"offshift card {card.name}: replay buffer of {record.get('algorithm')} "
+                "algorithm_name": f"offshift card {card.name}: replay buffer of {algorithm} "
                                   f"(seed {seed}) at env step {steps}",
                 "author": ["offshift"],
                 "description": card.description or f"replay buffer of an offshift online run on {card.env_id}",
