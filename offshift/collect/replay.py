@@ -114,13 +114,7 @@ def replay_from_recording(card: DatasetCard, log: ReplayLog, env_steps: int, *, 
         "run_env_kwargs": dict(log.env_kwargs),
         "run_env_steps": env_steps,
         "rewards_exact": True,
-        "train_command": card.train_command,
-        "select": card.replay_select,
-        "seed": card.seed,
-        "transitions": want,
-        "dropped_leading_episodes": dropped,
-        "offshift_version": __version__,
-        **versions(),
+        **_card_provenance(card, want, dropped),
     }
     return _assemble(card, where, eps, data["observations"].shape[1:], step, log.algorithm, log.seed, env_steps,
                      "the recording's")
@@ -282,6 +276,15 @@ def replay_from_checkpoint(card: DatasetCard, *, checkpoint: str | os.PathLike[s
         "run_shifts": shifts,
         "reward_column": m,
         "rewards_exact": bool(exact),
+        **_card_provenance(card, want, dropped),
+    }
+    return _assemble(card, where, eps, data["observations"].shape[1:], step, record.get("algorithm"), seed, steps,
+                     "the buffer's")
+
+
+def _card_provenance(card: DatasetCard, want: int, dropped: int) -> dict[str, Any]:
+    """The provenance fields both replay sources end with: the card's choice and the versions."""
+    return {
         "train_command": card.train_command,
         "select": card.replay_select,
         "seed": card.seed,
@@ -290,8 +293,6 @@ def replay_from_checkpoint(card: DatasetCard, *, checkpoint: str | os.PathLike[s
         "offshift_version": __version__,
         **versions(),
     }
-    return _assemble(card, where, eps, data["observations"].shape[1:], step, record.get("algorithm"), seed, steps,
-                     "the buffer's")
 
 
 def _select(card: DatasetCard, where: str, all_lengths: np.ndarray, keep: np.ndarray, source: str,
