@@ -42,13 +42,20 @@ def reward_columns(
     shifts: Sequence[float],
     *,
     scale: float = 1.0,
-    terminal_mode: str = "plain",
+    terminal_mode: str | Sequence[str] = "plain",
     gamma: float | None = None,
 ) -> np.ndarray:
-    """``[N, M]`` float32 rewards, column m relabeled with ``shifts[m]`` (see :mod:`offshift.relabel`)."""
+    """``[N, M]`` float32 rewards, column m relabeled with ``shifts[m]`` (see :mod:`offshift.relabel`).
+
+    ``terminal_mode``: one mode for every column, or one per column (plain and absorbing members
+    side by side on the same minibatches).
+    """
+    modes = [terminal_mode] * len(shifts) if isinstance(terminal_mode, str) else list(terminal_mode)
+    if len(modes) != len(shifts):
+        raise ValueError(f"{len(modes)} terminal modes for {len(shifts)} shifts")
     cols = [
-        shifted_rewards(data.rewards, data.terminations, shift=b, scale=scale, terminal_mode=terminal_mode, gamma=gamma)
-        for b in shifts
+        shifted_rewards(data.rewards, data.terminations, shift=b, scale=scale, terminal_mode=mode, gamma=gamma)
+        for b, mode in zip(shifts, modes, strict=True)
     ]
     return np.stack(cols, axis=1).astype(np.float32)
 

@@ -64,7 +64,9 @@ class OfflineRunConfig:
     """One member per shift b, trained side by side on the same minibatches (paired)."""
     scale: float = 1.0
     """Reward scale k in k·r + b."""
-    terminal_mode: str = "plain"
+    terminal_mode: str | tuple[str, ...] = "plain"
+    """One mode for every member, or one per member (``shifts[m]`` trains in ``terminal_mode[m]``):
+    plain and absorbing members on the same minibatches and initialisation."""
     gamma: float | None = None
     """Discount for the absorbing relabel and the init offset; None = the algorithm's own."""
     shift_via: str = "relabel"
@@ -77,17 +79,35 @@ class OfflineRunConfig:
     max_episode_steps: int | None = None
     """Evaluation episode limit; None = the env's registered limit."""
 
+    @property
+    def member_modes(self) -> tuple[str, ...]:
+        """The terminal mode of each member, in the order of ``shifts``."""
+        if isinstance(self.terminal_mode, str):
+            return (self.terminal_mode,) * len(self.shifts)
+        return tuple(self.terminal_mode)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "shifts", tuple(float(b) for b in self.shifts))
         if not self.shifts:
             raise ConfigError("shifts must name at least one shift")
-        if self.terminal_mode not in TERMINAL_MODES:
-            raise ConfigError(f"terminal_mode must be one of {', '.join(TERMINAL_MODES)}, got '{self.terminal_mode}'")
+        if not isinstance(self.terminal_mode, str):
+            modes = tuple(self.terminal_mode)
+            if len(modes) != len(self.shifts):
+                raise ConfigError(f"terminal_mode names {len(modes)} modes for {len(self.shifts)} shifts; "
+                                  "give one mode, or one per shift")
+            # One distinct mode is the single-mode run (same keys as before per-member modes existed).
+            object.__setattr__(self, "terminal_mode", modes[0] if len(set(modes)) == 1 else modes)
+        for mode in self.member_modes:
+            if mode not in TERMINAL_MODES:
+                raise ConfigError(f"terminal_mode must be one of {', '.join(TERMINAL_MODES)}, got '{mode}'")
+        if len(set(zip(self.shifts, self.member_modes, strict=True))) != len(self.shifts):
+            pairs = [f"{m} {b:+g}" for b, m in zip(self.shifts, self.member_modes, strict=True)]
+            raise ConfigError(f"shifts {pairs} name one (terminal mode, shift) twice; each trains once")
         for b in self.shifts:
             check_shift_args(b, self.scale, "plain", None)  # gamma is checked once the algorithm's is known
         if self.shift_via not in SHIFT_VIA:
             raise ConfigError(f"shift_via must be one of {', '.join(SHIFT_VIA)}, got '{self.shift_via}'")
-        if self.shift_via == "init" and self.terminal_mode != "absorbing":
+        if self.shift_via == "init" and set(self.member_modes) != {"absorbing"}:
             raise ConfigError(
                 "shift_via 'init' is the exact equivalent of a shift only with terminal_mode 'absorbing' "
                 "(a plain shift also changes terminal targets); pass --terminal-mode absorbing"
@@ -163,7 +183,7 @@ def train_offline(
     check_reshift(data.meta, shifting=shifting, allow=allow_reshift, where=where)
     if len(data) == 0:
         raise DatasetError(f"{where}: dataset has no transitions; nothing to train on")
-    if len(set(run.shifts)) != len(run.shifts):
+    if isinstance(run.terminal_mode, str) and len(set(run.shifts)) != len(run.shifts):
         raise ConfigError(
             f"shifts {list(run.shifts)} name one shift twice; each shift trains once (one run key per shift)"
         )
@@ -188,10 +208,10 @@ def train_offline(
     check_memory(batch_memory_estimate(batch_size, obs_shape, act_shape, members=M),
                  f"batch_size {batch_size:,}", device=device)
     if run.shift_via == "relabel":
-        rewards = reward_columns(data, run.shifts, scale=run.scale, terminal_mode=run.terminal_mode, gamma=gamma)
+        rewards = reward_columns(data, run.shifts, scale=run.scale, terminal_mode=run.member_modes, gamma=gamma)
         init_offsets = None
     else:  # absorbing mode: training on k·r+b from β ≡ training on k·r from β − b/(1−γ)
-        rewards = reward_columns(data, [0.0] * M, scale=run.scale, terminal_mode=run.terminal_mode, gamma=gamma)
+        rewards = reward_columns(data, [0.0] * M, scale=run.scale, terminal_mode=run.member_modes, gamma=gamma)
         init_offsets = torch.tensor([-b / (1.0 - gamma) for b in run.shifts], dtype=torch.float64)
     buffer = Buffer.from_transitions(
         data, rewards, device=device, seed=derive_seed(trainer_cfg.seed, BUFFER_SEED_STREAM)
@@ -214,7 +234,7 @@ def train_offline(
         "env_id": env_id,
         "max_episode_steps": run.max_episode_steps,
         "scale": run.scale,
-        "terminal_mode": run.terminal_mode,
+        "terminal_mode": run.terminal_mode if isinstance(run.terminal_mode, str) else list(run.terminal_mode),
         "gamma": gamma,
         "shift_via": run.shift_via,
     }
@@ -231,7 +251,7 @@ def train_offline(
     )
     templates = [
         RunRecord(
-            run_key=config_hash({**base, "shift": b}),
+            run_key=config_hash({**base, "terminal_mode": mode, "shift": b}),  # a member's key is its single run's
             group_key=group_key,
             algorithm=run.algo,
             kind="offline",
@@ -243,7 +263,7 @@ def train_offline(
             shifts=run.shifts,
             scale=run.scale,
             reward_transform=total_transform(data.meta, shift=b, scale=run.scale),
-            terminal_mode=run.terminal_mode,
+            terminal_mode=mode,
             gamma=gamma,
             shift_via=run.shift_via,
             seed=trainer_cfg.seed,
@@ -253,7 +273,7 @@ def train_offline(
             command=command,
             extra={"max_episode_steps": run.max_episode_steps, "overrides": dict(run.overrides)},
         )
-        for m, b in enumerate(run.shifts)
+        for m, (b, mode) in enumerate(zip(run.shifts, run.member_modes, strict=True))
     ]
     eval_spec = EvalSpec(env=env_id, max_episode_steps=run.max_episode_steps,
                          references=reference_scores(env_id, data.meta))

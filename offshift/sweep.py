@@ -283,7 +283,7 @@ class Job:
         p = self.params
         where = p.get("dataset") or p.get("env_id")
         seed = p["seed"] if "seed" in p else p["trainer"]["seed"]
-        mode = f" mode={p['terminal_mode']}" if "terminal_mode" in p else ""
+        mode = f" mode={p['terminal_mode']}" if isinstance(p.get("terminal_mode"), str) else ""
         return f"{p['algo']} {where}{mode} seed={seed} {','.join(self.labels)}"
 
 
@@ -412,7 +412,8 @@ def plan(spec: SweepSpec, results: str | os.PathLike[str], only: Mapping[str, Se
                 damaged.extend(p for scan in found.values() for p in scan.damaged if p not in damaged)
         single = {**single, "_key": key}
         if single["kind"] == "offline":
-            g = config_hash({k: v for k, v in single.items() if k not in ("shift", "_key")})
+            # One process per (dataset, algorithm, seed, ...): its shifts and terminal modes are members.
+            g = config_hash({k: v for k, v in single.items() if k not in ("shift", "terminal_mode", "_key")})
         else:
             g = key
         groups.setdefault(g, []).append(single)
@@ -474,6 +475,7 @@ def _job(members: Sequence[Mapping[str, Any]]) -> Job:
     first = members[0]
     b = first["budget"]
     if first["kind"] == "offline":
+        modes = [m["terminal_mode"] for m in members]
         params = {
             "algo": first["algo"],
             "dataset": first["dataset"],
@@ -481,7 +483,7 @@ def _job(members: Sequence[Mapping[str, Any]]) -> Job:
             "overrides": first["overrides"],
             "shifts": [m["shift"] for m in members],
             "scale": first["scale"],
-            "terminal_mode": first["terminal_mode"],
+            "terminal_mode": modes[0] if len(set(modes)) == 1 else modes,
             "gamma": first["gamma"],
             "trainer": {
                 "steps": int(b["steps"]),
@@ -492,7 +494,8 @@ def _job(members: Sequence[Mapping[str, Any]]) -> Job:
                 "device": first["device"],
             },
         }
-        labels = tuple(f"{m['shift']:+g}" for m in members)
+        labels = tuple(f"{m['shift']:+g}" if len(set(modes)) == 1 else f"{m['terminal_mode']} {m['shift']:+g}"
+                       for m in members)
     else:
         params = {
             "algo": first["algo"],

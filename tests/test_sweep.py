@@ -191,9 +191,11 @@ def test_plan_is_seed_major(tmp_path):
     text = spec_path.read_text().replace('terminal_modes = ["plain"]', 'terminal_modes = ["plain", "absorbing"]')
     spec_path.write_text(text)
     jobs, _ = plan(load_spec(spec_path), tmp_path / "res")
-    assert len(jobs) == 6
-    assert [j.params["trainer"]["seed"] for j in jobs] == [0, 0, 1, 1, 2, 2]
-    assert [j.params["terminal_mode"] for j in jobs] == ["plain", "absorbing"] * 3
+    assert len(jobs) == 3  # both terminal modes are members of one process per seed
+    assert [j.params["trainer"]["seed"] for j in jobs] == [0, 1, 2]
+    n = len(jobs[0].params["shifts"]) // 2
+    assert [j.params["terminal_mode"] for j in jobs] == [["plain"] * n + ["absorbing"] * n] * 3
+    assert all(len(j.run_keys) == 2 * n for j in jobs)
 
 
 def test_only_selects_a_slice_with_the_full_sweeps_keys(tmp_path):

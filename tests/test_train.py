@@ -341,6 +341,41 @@ def test_shift_via_init_passes_offsets_and_raw_rewards(data, tmp_path, monkeypat
         run_config(shift_via="init", shifts=(8.0,))
 
 
+def test_plain_and_absorbing_members_of_one_run_reproduce_the_single_mode_runs(tmp_path):
+    """Per-member terminal modes: each member trains its single-mode run, key and numbers alike."""
+    term = pendulum_data(terminate_last=True)
+    mixed = train(term, tmp_path / "mixed", run_config(shifts=(0.0, 8.0, 8.0),
+                                                      terminal_mode=("plain", "plain", "absorbing")))
+    assert [(r.shift, r.terminal_mode) for r in mixed] == [(0.0, "plain"), (8.0, "plain"), (8.0, "absorbing")]
+    assert len({r.group_key for r in mixed}) == 1 and len({r.run_key for r in mixed}) == 3
+    plain = train(term, tmp_path / "plain", run_config(shifts=(0.0, 8.0)))
+    absorbing = train(term, tmp_path / "absorbing", run_config(shifts=(8.0,), terminal_mode="absorbing"))
+    strip = lambda r: {k: v for k, v in r.numbers().items() if k not in ("trainer_config", "members")}  # noqa: E731
+    for got, want in zip(mixed, [*plain, *absorbing], strict=True):
+        assert got.run_key == want.run_key
+        assert [p.mean_return for p in got.curve] == pytest.approx([p.mean_return for p in want.curve], rel=1e-5)
+        assert strip(got).keys() == strip(want).keys()
+    # the critics: member m of the mixed run is member m of its single-mode run, and the absorbing
+    # member (other rewards at terminations) differs from the plain one of the same shift
+    critic = lambda out: agent_state(out, 40)["critic"]  # noqa: E731
+    got, plain_c, abs_c = critic(tmp_path / "mixed"), critic(tmp_path / "plain"), critic(tmp_path / "absorbing")
+    for name, w in got.items():
+        torch.testing.assert_close(w[:2], plain_c[name], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(w[2:], abs_c[name], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(got["layers.0.weight"][1], got["layers.0.weight"][2])
+    # one mode for every member is the single-mode run itself (same group key as before)
+    same = run_config(shifts=(0.0, 8.0), terminal_mode=("plain", "plain"))
+    assert same.terminal_mode == "plain"
+    with pytest.raises(ConfigError, match="2 modes for 3 shifts"):
+        run_config(shifts=(0.0, 1.0, 8.0), terminal_mode=("plain", "absorbing"))
+    with pytest.raises(ConfigError, match="twice"):
+        run_config(shifts=(8.0, 8.0), terminal_mode=("absorbing", "absorbing"))
+    with pytest.raises(ConfigError, match="terminal_mode"):
+        run_config(shifts=(0.0, 8.0), terminal_mode=("plain", "sticky"))
+    with pytest.raises(ConfigError, match="absorbing"):
+        run_config(shifts=(0.0, 8.0), terminal_mode=("plain", "absorbing"), shift_via="init")
+
+
 def test_dataset_env_mismatch_and_discrete_data_are_config_errors(data, tmp_path):
     with pytest.raises(ConfigError, match="observations have shape"):
         train(data, tmp_path / "x", run_config(env_id="MountainCarContinuous-v0"))
