@@ -33,6 +33,7 @@ with the reference exactly.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import html
 import io
 import json
@@ -70,8 +71,10 @@ CSV_FIELDS = (
 AGG_FIELDS = (
     "scale", "algorithm", "preset", "terminal_mode", "shift", "tasks", "runs", "iqm", "iqm_lo", "iqm_hi",
     "mean", "mean_lo", "mean_hi", "optimality_gap", "gap_lo", "gap_hi", "compared_with", "p_improve",
-    "p_improve_lo", "p_improve_hi",
+    "p_improve_lo", "p_improve_hi", "diff", "pairs", "p_value", "p_holm", "verdict",
 )
+MIN_AGG_TASKS = 2
+"""An aggregate verdict pools at least two tasks (one task is its cell's verdict)."""
 BOOTSTRAP_REPS = 10_000
 MIN_SEEDS_IQM = 4
 """A cell's IQM is shown from 4 seeds (``trim_mean(x, 0.25)`` trims nothing below)."""
@@ -444,6 +447,14 @@ class Aggregate:
     compared_with: str
     p_improve: tuple[float, float, float] | None
     """P(this > baseline) averaged over the tasks both have, with a stratified-bootstrap interval."""
+    diff: float | None = None
+    """Mean over tasks of the mean paired difference from the baseline (seeds both have)."""
+    pairs: int = 0
+    p: float | None = None
+    """Two-sided sign-flip p of ``diff = 0`` over every pair of every task (:func:`stats.stratified_paired`)."""
+    p_holm: float | None = None
+    verdict: str = ""
+    """``better``, ``worse``, ``no difference shown``, ``not judged: ...`` or ``baseline``."""
 
     def as_csv(self) -> dict[str, object]:
         g, p = self.gap, self.p_improve
@@ -457,6 +468,10 @@ class Aggregate:
             "gap_hi": "" if g is None else _r(g[2]), "compared_with": self.compared_with,
             "p_improve": "" if p is None else _r(p[0], 4), "p_improve_lo": "" if p is None else _r(p[1], 4),
             "p_improve_hi": "" if p is None else _r(p[2], 4),
+            "diff": "" if self.diff is None else _r(self.diff), "pairs": self.pairs,
+            "p_value": "" if self.p is None else _r(self.p, 4),
+            "p_holm": "" if self.p_holm is None else _r(self.p_holm, 4),
+            "verdict": self.verdict,
         }
 
 
@@ -467,7 +482,8 @@ def _agg_key(row: Row) -> tuple[str, str, str, str, str]:
 
 def build_aggregates(rows: Sequence[Row], *, reps: int = BOOTSTRAP_REPS,
                      baseline: str | None = None) -> list[Aggregate]:
-    """rliable's aggregates per (scale, algorithm, preset, terminal mode, shift) across tasks."""
+    """rliable's aggregates per (scale, algorithm, preset, terminal mode, shift) across tasks, each
+    with a pooled paired test against the baseline (Holm over the judged aggregates)."""
     groups: dict[tuple[str, ...], list[Row]] = defaultdict(list)
     for row in rows:
         groups[_agg_key(row)].append(row)
@@ -481,12 +497,23 @@ def build_aggregates(rows: Sequence[Row], *, reps: int = BOOTSTRAP_REPS,
         base_algo = algo if baseline is None else baseline
         base_rows = {r.key.task: r for r in rows if _agg_key(r)[0] == scale and r.key.algorithm == base_algo
                      and r.key.preset == preset and r.key.terminal_mode == mode and _is_baseline(r.key.shift)}
-        p_imp = None
+        p_imp, test, verdict = None, None, "baseline"
         if not (base_algo == algo and _is_baseline(shift)):
             pairs = [(r.scores, base_rows[r.key.task].scores) for r in grp if r.key.task in base_rows]
             if pairs:
                 p_imp = stats.probability_of_improvement_ci([a for a, _ in pairs], [b for _, b in pairs],
                                                             reps=min(reps, 2000))
+            diffs = [_paired_diffs(r, base_rows[r.key.task]) for r in grp if r.key.task in base_rows]
+            test = stats.stratified_paired(diffs) if diffs else None
+            with_pairs = sum(1 for d in diffs if d.size)
+            if test is None:
+                verdict = "no baseline"
+            elif with_pairs < MIN_AGG_TASKS:
+                verdict = f"not judged: {with_pairs} task with pairs" if with_pairs == 1 else "not judged: no pairs"
+            elif test[1] < stats.MIN_PAIRS:
+                verdict = f"not judged: n < {stats.MIN_PAIRS}"
+            else:
+                verdict = "judged"
         out.append(Aggregate(
             scale=scale, algorithm=algo, preset=preset, terminal_mode=mode, shift=shift,
             tasks=tuple(r.key.task for r in grp), runs=tuple(len(r.scores) for r in grp), strata=tuple(strata),
@@ -495,8 +522,22 @@ def build_aggregates(rows: Sequence[Row], *, reps: int = BOOTSTRAP_REPS,
             gap=None if gamma is None else stats.stratified_bootstrap(strata, stats.optimality_gap(gamma), reps=reps),
             compared_with="b=0" if baseline is None else f"{baseline} b=0",
             p_improve=p_imp,
+            diff=None if test is None else test[0], pairs=0 if test is None else test[1],
+            p=None if test is None else test[2], verdict=verdict,
         ))
+    judged = [i for i, a in enumerate(out) if a.verdict == "judged"]
+    adjusted = stats.holm([float(out[i].p or 1.0) for i in judged])
+    for i, p_holm in zip(judged, adjusted, strict=True):
+        a = out[i]
+        word = ("better" if (a.diff or 0.0) > 0 else "worse") if p_holm <= stats.ALPHA else "no difference shown"
+        out[i] = dataclasses.replace(a, p_holm=float(p_holm), verdict=word)
     return out
+
+
+def _paired_diffs(row: Row, base: Row) -> np.ndarray:
+    """``row - base`` for the seeds both rows have, in seed order."""
+    mine, theirs = dict(zip(row.seeds, row.scores)), dict(zip(base.seeds, base.scores))
+    return np.array([mine[s] - theirs[s] for s in sorted(set(mine) & set(theirs))], dtype=np.float64)
 
 
 # -- writing ----------------------------------------------------------------------------
@@ -652,9 +693,19 @@ def aggregates_markdown(aggs: Sequence[Aggregate], baseline: str | None) -> list
            "scores, 1 for MiniGrid returns; lower is better); "
            + ("`P(>0)`: probability of improvement over b = 0, averaged over tasks." if baseline is None else
               f"`P(>base)`: probability of improvement over {md(baseline)} b = 0, averaged over tasks.")
-           + " Descriptive: the verdicts are per cell, below. These are rliable's percentile-bootstrap intervals, "
+           + " These intervals are descriptive: they are rliable's percentile-bootstrap intervals, "
            "which are too narrow with few runs per task (one task: 73% coverage measured at 3 runs, 82% at 5, 90% "
-           "at 10; tests/test_stats_calibration.py). Performance profiles: profiles.png.", ""]
+           "at 10; tests/test_stats_calibration.py). Performance profiles: profiles.png.",
+           "",
+           "**Pooled verdicts.** `Δ` is the mean over tasks of each task's mean paired difference from "
+           + ("b = 0" if baseline is None else f"{md(baseline)} b = 0")
+           + " (the seeds both have; every task weighs the same), `pairs` the seed pairs of all tasks, `p` the "
+           "two-sided sign-flip test of Δ = 0 that flips each pair independently (exact up to 16 pairs, else "
+           f"50,000 seeded draws), `Holm p` that p adjusted by Holm's method over every judged row of this table, "
+           f"so the chance of any false \"better\" or \"worse\" among the pooled verdicts is at most "
+           f"{stats.ALPHA:.0%} (a family of its own, beside the cells' family below). A pooled verdict needs at "
+           f"least {MIN_AGG_TASKS} tasks and {stats.MIN_PAIRS} pairs; it says whether the shift helps on "
+           "average over these tasks, not on each.", ""]
     by_scale: dict[str, list[Aggregate]] = defaultdict(list)
     for a in aggs:
         by_scale[a.scale].append(a)
@@ -662,13 +713,18 @@ def aggregates_markdown(aggs: Sequence[Aggregate], baseline: str | None) -> list
         d = _decimals([v for a in grp for v in a.mean])
         out += [f"### {md(scale)}", "",
                 "| algorithm | preset | terminal mode | shift | tasks | runs per task | IQM [95% CI] | mean [95% CI] "
-                f"| optimality gap | {'P(>0)' if baseline is None else 'P(>base)'} |",
-                "|---|---|---|---|---|---|---|---|---|---|"]
+                f"| optimality gap | {'P(>0)' if baseline is None else 'P(>base)'} | Δ | pairs | p | Holm p "
+                "| verdict |",
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for a in grp:
-            out.append(f"| {md(a.algorithm)} | {md(a.preset)} | {md(a.terminal_mode)} | {md(a.shift)} "
+            shift = md(a.shift)
+            shift = f"**{shift}**" if a.verdict == "better" else f"*{shift}*" if a.verdict == "worse" else shift
+            out.append(f"| {md(a.algorithm)} | {md(a.preset)} | {md(a.terminal_mode)} | {shift} "
                        f"| {len(a.tasks)} | "
                        f"{' '.join(map(str, a.runs))} | {_fmt_ci(a.iqm, d)} | {_fmt_ci(a.mean, d)} | "
-                       f"{_fmt_ci(a.gap, d)} | {_fmt_ci(a.p_improve, 2)} |")
+                       f"{_fmt_ci(a.gap, d)} | {_fmt_ci(a.p_improve, 2)} | "
+                       f"{'—' if a.diff is None else f'{a.diff:+.{d}f}'} | {a.pairs or '—'} | "
+                       f"{_fmt_p(a.p)} | {_fmt_p(a.p_holm)} | {md(a.verdict)} |")
         out.append("")
     return out
 

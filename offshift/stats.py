@@ -115,6 +115,25 @@ def sign_flip_pvalue(d: np.ndarray, *, seed: int = 0) -> float:
     return float(sign_flip_pvalues(np.asarray(d, dtype=np.float64).ravel()[None, :], seed=seed)[0])
 
 
+def stratified_paired(diffs: Sequence[np.ndarray], *, seed: int = 0) -> tuple[float, int, float]:
+    """A paired test pooled over tasks: ``(delta, pairs, p)`` for per-task paired differences.
+
+    ``delta`` is the mean over tasks of each task's mean paired difference (every task weighs
+    the same, whatever its seeds), the difference of rliable's "mean of task means". ``p`` is the
+    two-sided sign-flip test of ``delta = 0``: under the null each pair's two runs are
+    exchangeable, so every difference flips sign independently; the statistic is the sum of
+    ``d_ts / n_t``, hence exactly :func:`sign_flip_pvalues` on the weighted differences (exact
+    up to 16 pairs, else 50,000 seeded draws). Valid whatever the tasks' scales and spreads.
+    """
+    parts = [np.asarray(d, dtype=np.float64).ravel() for d in diffs]
+    parts = [d for d in parts if d.size]
+    if not parts:
+        return math.nan, 0, 1.0
+    weighted = np.concatenate([d / d.size for d in parts])
+    delta = float(weighted.sum() / len(parts))
+    return delta, int(weighted.size), float(sign_flip_pvalues(weighted[None, :], seed=seed)[0])
+
+
 def min_attainable_p(n: int) -> float:
     """The smallest two-sided sign-flip p with n pairs: ``2 / 2^n`` (1 for n = 0)."""
     return min(1.0, 2.0 / 2.0 ** n)

@@ -415,3 +415,64 @@ def test_an_unwritable_leaderboard_folder_is_one_line_and_leaves_the_old_files(t
     monkeypatch.undo()
     assert_one_line_error(code, err, "leaderboard", "Read-only file system")
     assert (out / "leaderboard.md").read_text() == "old"
+
+
+def _brute_pooled_p(diffs):
+    """Independent oracle: enumerate every sign assignment of the pooled statistic itself."""
+    import itertools
+
+    flat = [(t, d) for t, ds in enumerate(diffs) for d in ds]
+    def stat(signs):
+        sums = [0.0] * len(diffs)
+        for (t, d), s in zip(flat, signs):
+            sums[t] += s * d / len(diffs[t])
+        return abs(sum(sums) / len(diffs))
+    obs = stat([1] * len(flat))
+    hits = sum(stat(s) >= obs - 1e-12 for s in itertools.product((1, -1), repeat=len(flat)))
+    return hits / 2 ** len(flat)
+
+
+def test_pooled_paired_test_matches_brute_force_and_weighs_tasks_equally():
+    from offshift import stats
+
+    diffs = [np.array([1.0, -0.5, 2.0]), np.array([0.3, 0.1, -0.2, 0.4, 0.5]), np.array([-1.0, 3.0])]
+    delta, n, p = stats.stratified_paired(diffs)
+    assert n == 10 and delta == pytest.approx((2.5 / 3 + 1.1 / 5 + 1.0) / 3)
+    assert p == pytest.approx(_brute_pooled_p(diffs))
+
+
+def test_pooled_paired_test_keeps_its_error_rate_under_the_null():
+    """Tasks of very different scales and skewed differences, symmetric under the null: the
+    rejection rate at 5% stays at or below 5% (binomial slack for 2,000 trials); a real gain of
+    one spread in every task is found most of the time (9 pairs: exact, 512 sign vectors)."""
+    from offshift import stats
+
+    rng = np.random.default_rng(0)
+    trials, rejects, power = 2000, 0, 0
+    for _ in range(trials):
+        null = [rng.choice((-1, 1), 3) * rng.exponential(scale, 3) for scale in (1.0, 30.0, 300.0)]
+        rejects += stats.stratified_paired(null)[2] <= 0.05
+    for _ in range(200):
+        power += stats.stratified_paired([rng.normal(1.0, 1.0, 3) for _ in range(3)])[2] <= 0.05
+    assert rejects / trials <= 0.05 + 3 * np.sqrt(0.05 * 0.95 / trials)
+    assert power / 200 > 0.5
+
+
+def test_pooled_verdict_decides_what_no_cell_can():
+    """Five seeds per task: no cell can reach p <= 0.05 (2/32), but 15 pairs over three tasks can;
+    the pairing is by seed, so a large seed effect does not hide a small consistent gain."""
+    seed_effect = [0.0, 40.0, -30.0, 15.0, 70.0]
+    recs = []
+    for task in ("offshift/a-v0", "offshift/b-v0", "offshift/c-v0"):
+        recs += sweep({0.0: [30 + e for e in seed_effect], 8.0: [31 + e for e in seed_effect],
+                       -8.0: [30 + e + (1 if i % 2 else -1) for i, e in enumerate(seed_effect)]}, task=task)
+    rows, _ = build_rows(recs)
+    assert {r.verdict for r in rows if r.key.shift == "+8"} == {"no difference shown"}
+    aggs = {a.shift: a for a in build_aggregates(rows, reps=200)}
+    assert aggs["+8"].verdict == "better" and aggs["+8"].pairs == 15 and aggs["+8"].diff == pytest.approx(1.0)
+    assert aggs["+8"].p == pytest.approx(2 / 2 ** 15) and aggs["+8"].p_holm == pytest.approx(2 * 2 / 2 ** 15)
+    assert aggs["-8"].verdict == "no difference shown" and aggs["0"].verdict == "baseline"
+    one_task = {a.shift: a for a in build_aggregates([r for r in rows if r.key.task == "offshift/a-v0"], reps=200)}
+    assert one_task["+8"].verdict.startswith("not judged")
+    few = [r for r in recs if r.seed < 1]
+    assert {a.shift: a for a in build_aggregates(build_rows(few)[0], reps=200)}["+8"].verdict == "not judged: n < 5"
