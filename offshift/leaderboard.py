@@ -526,7 +526,7 @@ def build_aggregates(rows: Sequence[Row], *, reps: int = BOOTSTRAP_REPS,
             p=None if test is None else test[2], verdict=verdict,
         ))
     judged = [i for i, a in enumerate(out) if a.verdict == "judged"]
-    adjusted = stats.holm([(1.0 if out[i].p is None else float(out[i].p)) for i in judged])
+    adjusted = stats.holm([p for i in judged if (p := out[i].p) is not None])
     for i, p_holm in zip(judged, adjusted, strict=True):
         a = out[i]
         word = ("better" if (a.diff or 0.0) > 0 else "worse") if p_holm <= stats.ALPHA else "no difference shown"
