@@ -363,6 +363,32 @@ def d3rlpy_rates(args: argparse.Namespace) -> dict[str, float] | str:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def compare_slices(sizes: list[int], members: list[int], seconds: float, repeats: int = 3) -> None:
+    """CQL small's updates per CPU-second at each ``CPU_SLICE_BYTES``, alternated ``repeats``
+    times in this process (the best of each): a ratio that a busy machine leaves fair."""
+    from offshift.algos import common
+    from offshift.algos.registry import Spaces
+
+    mod, cfg = offshift_config("cql", "small", False)
+    spaces = Spaces(obs_shape=(OBS_DIM,), discrete=False, action_dim=ACT_DIM, action_low=(-1.0,) * ACT_DIM,
+                    action_high=(1.0,) * ACT_DIM)
+    default = common.CPU_SLICE_BYTES
+    try:
+        for m in members:
+            agent = mod.make(cfg, spaces, members=m, seed=0)
+            data = batches(cfg.batch_size, m)
+            best = dict.fromkeys(sizes, 0.0)
+            for _ in range(repeats):
+                for size in sizes:
+                    common.CPU_SLICE_BYTES = size
+                    r = rate(lambda i: agent.update(data[i % len(data)]), seconds)  # noqa: B023
+                    best[size] = max(best[size], r / CPU_WALL[0])
+            print(f"CQL small M={m}, updates per CPU-second by slice size: "
+                  + ", ".join(f"{size >> 10} KiB {r:.1f}" for size, r in best.items()) + f"   [{load()}]")
+    finally:
+        common.CPU_SLICE_BYTES = default
+
+
 # -- main -----------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -378,6 +404,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--d3rlpy-python", default=None, help="python of a venv with d3rlpy (else $D3RLPY_PYTHON)")
     p.add_argument("--d3rlpy-worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--no-pin", action="store_true", help="with --threads 1, do not pin the process to one CPU")
+    p.add_argument("--slices", default=None, metavar="KIB,KIB,...",
+                   help="only compare CQL small's row-slice sizes (common.CPU_SLICE_BYTES, in KiB), alternated")
     args = p.parse_args(argv)
     presets = args.presets.split(",")
     pinned = pin_to_one_cpu() if args.threads == 1 and not args.no_pin else None
@@ -390,6 +418,9 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({k: d3rlpy_rate(*k.split("/"), args.seconds) for k in keys}))
         return
 
+    if args.slices:
+        compare_slices([int(k) << 10 for k in args.slices.split(",")], [1, args.members], args.seconds)
+        return
     print(f"torch {torch.__version__}, {args.threads} thread(s), {args.seconds:g} s per measurement, "
           f"Hopper-sized data (obs {OBS_DIM}, action {ACT_DIM}); {os.cpu_count()} cpus, "
           + (f"pinned to cpu {pinned}" if pinned is not None else "not pinned") + f", {load()}")

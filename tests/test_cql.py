@@ -323,3 +323,29 @@ def test_compiled_update_matches_eager():
     pa, pb = network_params(agents[0]), network_params(agents[1])
     for k in pa:
         torch.testing.assert_close(pa[k], pb[k], rtol=1e-4, atol=1e-5)
+
+
+def test_row_slices_change_the_layout_not_the_update(monkeypatch):
+    """The critic's sampled-action rows are evaluated in cache-sized slices on CPU: forced to many
+    slices, two updates give the unsliced update's losses and parameters (float tolerance)."""
+    cfg = tiny_config(cql)
+    data = random_transitions(200, seed=4)
+    shifts = [0.0, 8.0]
+    results = []
+    real = C.num_slices
+    for slice_bytes in (1 << 30, 1):
+        monkeypatch.setattr(C, "CPU_SLICE_BYTES", slice_bytes)
+        calls: list[int] = []
+        monkeypatch.setattr(C, "num_slices", lambda *a, calls=calls: calls.append(real(*a)) or calls[-1])
+        agent = cql.make(cfg, SPACES, members=2, seed=3)
+        buf = buffer_for(data, shifts, seed=5)
+        metrics = [agent.update(buf.sample(cfg.batch_size)) for _ in range(2)]
+        results.append((metrics, agent.state_dict()["modules"], max(calls)))
+    (m0, p0, n0), (m1, p1, n1) = results
+    assert n0 == 1 and n1 == cfg.batch_size  # one slice, then one state per slice
+    for a, b in zip(m0, m1):
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    for net in p0:
+        for name in p0[net]:
+            torch.testing.assert_close(p0[net][name], p1[net][name], rtol=1e-5, atol=1e-6, msg=f"{net}.{name}")
