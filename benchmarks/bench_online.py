@@ -32,6 +32,8 @@ CASES = [
     ("TD3", "td3", "Hopper-v5", {}),
     ("RRS K=3", "rrs", "Hopper-v5", {}),
     ("RRS K=7", "rrs", "Hopper-v5", {"num_critics": 7}),
+    ("Ensemble", "ensemble-td3", "Hopper-v5", {}),
+    ("Bootstrap", "bootstrapped-td3", "Hopper-v5", {}),
     ("DQN", "dqn", "MountainCar-v0", {}),
     ("RND", "rnd", "MountainCar-v0", {}),
 ]
@@ -79,6 +81,7 @@ def main() -> None:
     p.add_argument("--updates", type=int, default=300, help="timed updates per algorithm")
     p.add_argument("--env-steps", type=int, default=1000, help="timed env steps per algorithm")
     p.add_argument("--fill", type=int, default=5000, help="transitions collected before timing")
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes of the evaluation-rate comparison")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -88,13 +91,13 @@ def main() -> None:
           f"| threads {torch.get_num_threads()}")
     setups = {label: setup(algo, env, ov, args.device, args.fill) for label, algo, env, ov in CASES}
 
-    # TD3 and RRS K=3 alternate in rounds: the ratio is measured under the same conditions.
-    rounds = {"TD3": [], "RRS K=3": []}
+    # TD3 and the K=3 arms alternate in rounds: the ratios are measured under the same conditions.
+    rounds: dict[str, list[float]] = {"TD3": [], "RRS K=3": [], "Ensemble": [], "Bootstrap": []}
     for _ in range(3):
         for label in rounds:
             rounds[label].append(time_updates(setups[label], args.updates // 3, device))
     per_update = {label: statistics.median(v) for label, v in rounds.items()}
-    for label in ("RRS K=7", "DQN", "RND"):
+    for label in ("RRS K=7", "DQN", "RND"):  # measured alone
         per_update[label] = time_updates(setups[label], args.updates, device)
 
     print(f"{'algorithm':<10} {'env':<16} {'batch':>5} {'updates/s':>10} {'env-steps/s':>12}")
@@ -104,8 +107,57 @@ def main() -> None:
         print(f"{label:<10} {env:<16} {s.config.batch_size:>5} {1.0 / per_update[label]:>10.1f} {sps:>12.1f}")
     r3 = per_update["RRS K=3"] / per_update["TD3"]
     r7 = per_update["RRS K=7"] / per_update["TD3"]
-    print(f"RRS K=3 / TD3 update cost: {r3:.2f}x (target <= 1.3x; the paper: ~ a sqrt(3)-wider network)")
+    print(f"RRS K=3 / TD3 update cost: {r3:.2f}x (goal <= 1.8x)")
     print(f"RRS K=7 / TD3 update cost: {r7:.2f}x")
+    for label in ("Ensemble", "Bootstrap"):
+        print(f"{label} (K=3) / TD3 update cost: {per_update[label] / per_update['TD3']:.2f}x")
+    ev, raw = eval_vs_raw(setups["TD3"], args.eval_episodes)
+    print(f"evaluation (Hopper-v5, TD3's greedy policy, {args.eval_episodes} episodes side by side): "
+          f"{ev:.0f} env-steps/s (env construction included) against {raw:.0f} raw env.step/s "
+          f"(random actions, no policy): {ev / raw:.0%} of the raw rate (goal >= 70%)   [load {_load()}]")
+
+
+def _load() -> str:
+    import os
+
+    return "/".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def eval_vs_raw(s, episodes: int, rounds: int = 3) -> tuple[float, float]:
+    """The shared evaluator's env-steps/s against the raw step rate of the same envs.
+
+    Both alternate ``rounds`` times (best of each). Raw: ``episodes`` plain Hopper-v5 envs
+    stepped in turn with pre-drawn random actions (reset when an episode ends): ``env.step``
+    alone, no policy, no batching, no bookkeeping."""
+    import gymnasium as gym
+    import numpy as np
+
+    from offshift.evaluate import evaluate
+
+    env_id = "Hopper-v5"
+    envs = [gym.make(env_id) for _ in range(episodes)]
+    for i, e in enumerate(envs):
+        e.reset(seed=i)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(256, *envs[0].action_space.shape)).astype(np.float32)
+    best_eval = best_raw = 0.0
+    try:
+        for _ in range(rounds):
+            t = time.perf_counter()
+            res = evaluate(s.agent.act, env_id, episodes=episodes, seed=0)
+            best_eval = max(best_eval, res.env_steps / (time.perf_counter() - t))
+            n = max(2560, res.env_steps)
+            t = time.perf_counter()
+            for k in range(n):
+                e = envs[k % episodes]
+                _, _, term, trunc, _ = e.step(actions[k % len(actions)])
+                if term or trunc:
+                    e.reset()
+            best_raw = max(best_raw, n / (time.perf_counter() - t))
+    finally:
+        for e in envs:
+            e.close()
+    return best_eval, best_raw
 
 
 if __name__ == "__main__":

@@ -160,7 +160,7 @@ class EvalResult:
     references: References | None = None
     wall_time_s: float = 0.0
     env_steps: int = 0
-    """Sub-env steps taken, idle ones included (the cost of the evaluation)."""
+    """Env steps taken (the episodes' steps: idle slots are not stepped)."""
 
     @property
     def num_policies(self) -> int:
@@ -236,7 +236,6 @@ def evaluate(
     space's bounds; Discrete actions are cast to int64.
     """
     from gymnasium.spaces import Box, Discrete
-    from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
     if num_policies < 1 or episodes < 1 or max_envs < 1:
         raise ConfigError(f"num_policies, episodes and max_envs must be >= 1, got {num_policies}, "
@@ -250,35 +249,36 @@ def evaluate(
 
     first = make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)
     name = env_name(env, first)
-    fns: list[Callable[[], Any]] = [lambda: first] + [
-        (lambda: make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)) for _ in range(n - 1)
-    ]
-    venv = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.NEXT_STEP)
-    act_space, obs_space = venv.single_action_space, venv.single_observation_space
-    if obs_space.shape is None:  # Dict, Tuple, Text, ...: no array to batch
-        venv.close()
-        raise ConfigError(f"evaluate supports array observations (Box, Discrete), got {obs_space}")
-    obs_shape = tuple(obs_space.shape)
-    if isinstance(act_space, Box):
-        act_shape, low, high = tuple(act_space.shape), act_space.low, act_space.high
-    elif isinstance(act_space, Discrete):
-        act_shape, low, high = (), None, None
-    else:
-        venv.close()
-        raise ConfigError(f"evaluate supports Box and Discrete action spaces, got {act_space}")
-
-    # slot (p, w) runs policy p; episode[p, w] is the episode index it is running, -1 when idle.
-    episode = np.tile(np.arange(W), (P, 1))  # [P, W]
-    next_episode = np.full(P, W)  # [P]
-    ret = np.zeros((P, W), dtype=np.float64)
-    length = np.zeros((P, W), dtype=np.int64)
-    returns = np.full((P, E), np.nan, dtype=np.float64)
-    lengths = np.zeros((P, E), dtype=np.int64)
-    env_steps = 0
+    # One env per slot, stepped in a plain loop: only the slots whose episode is still running
+    # (a vector env would step the idle ones too, and pay its autoreset and info bookkeeping).
+    envs = [first] + [make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)
+                      for _ in range(n - 1)]
+    act_space, obs_space = first.action_space, first.observation_space
     try:
-        obs, _ = venv.reset(seed=[seeds[j] for j in episode.reshape(-1)])
-        while (episode >= 0).any():
-            obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device).reshape(P, W, *obs_shape)
+        if obs_space.shape is None or not isinstance(obs_space, (Box, Discrete)):  # Dict, Tuple, Text, ...
+            raise ConfigError(f"evaluate supports array observations (Box, Discrete), got {obs_space}")
+        obs_shape = tuple(obs_space.shape)
+        if isinstance(act_space, Box):
+            act_shape, low, high = tuple(act_space.shape), act_space.low, act_space.high
+        elif isinstance(act_space, Discrete):
+            act_shape, low, high = (), None, None
+        else:
+            raise ConfigError(f"evaluate supports Box and Discrete action spaces, got {act_space}")
+
+        # slot (p, w) runs policy p; episode[p, w] is the episode index it is running, -1 when idle.
+        episode = np.tile(np.arange(W), (P, 1))  # [P, W]
+        next_episode = np.full(P, W)  # [P]
+        ret = np.zeros((P, W), dtype=np.float64)
+        length = np.zeros((P, W), dtype=np.int64)
+        returns = np.full((P, E), np.nan, dtype=np.float64)
+        lengths = np.zeros((P, E), dtype=np.int64)
+        env_steps = 0
+        obs = np.zeros((n, *obs_shape), dtype=np.float32)
+        for i, first_episode in enumerate(episode.reshape(-1).tolist()):
+            obs[i] = np.asarray(envs[i].reset(seed=seeds[first_episode])[0], dtype=np.float32)
+        active = np.ones(n, dtype=np.bool_)
+        while active.any():
+            obs_t = torch.as_tensor(obs, device=device).reshape(P, W, *obs_shape)
             with torch.no_grad():
                 act_t = act_fn(obs_t)
             if tuple(act_t.shape) != (P, W, *act_shape):
@@ -288,31 +288,28 @@ def evaluate(
                 actions = np.clip(actions.astype(act_space.dtype), low, high)
             else:
                 actions = actions.astype(np.int64)
-            obs, reward, terminated, truncated, _ = venv.step(actions)
-            env_steps += n
-            active = episode >= 0  # [P, W]
-            ret += np.where(active, reward.reshape(P, W), 0.0)
-            length += active
-            done = active & (terminated | truncated).reshape(P, W)
-            if not done.any():
-                continue
-            reset_seeds: list[int | None] = [None] * n
-            reset_mask = np.zeros(n, dtype=np.bool_)
-            for p, w in zip(*np.nonzero(done)):  # episode ends only: not the hot path
-                j = episode[p, w]
+            for i in map(int, np.flatnonzero(active)):
+                o, reward, terminated, truncated, _ = envs[i].step(actions[i])
+                env_steps += 1
+                p, w = divmod(i, W)
+                ret[p, w] += float(reward)
+                length[p, w] += 1
+                if not (terminated or truncated):
+                    obs[i] = np.asarray(o, dtype=np.float32)
+                    continue
+                j = int(episode[p, w])
                 returns[p, j], lengths[p, j] = ret[p, w], length[p, w]
                 ret[p, w], length[p, w] = 0.0, 0
                 if next_episode[p] < E:
                     episode[p, w] = next_episode[p]
                     next_episode[p] += 1
-                    reset_mask[p * W + w] = True
-                    reset_seeds[p * W + w] = seeds[episode[p, w]]
+                    obs[i] = np.asarray(envs[i].reset(seed=seeds[episode[p, w]])[0], dtype=np.float32)
                 else:
-                    episode[p, w] = -1  # idle: whatever it does from now on is ignored
-            if reset_mask.any():
-                obs, _ = venv.reset(seed=reset_seeds, options={"reset_mask": reset_mask})
+                    episode[p, w] = -1  # idle: no longer stepped
+                    active[i] = False
     finally:
-        venv.close()
+        for e in envs:
+            e.close()
     assert not np.isnan(returns).any() and (lengths > 0).all()
     return EvalResult(
         env_id=name,
