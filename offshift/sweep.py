@@ -695,35 +695,70 @@ def _worker_init(parent: int) -> None:
     threading.Thread(target=watch, name="offshift-parent-watch", daemon=True).start()
 
 
+POOL_RESTARTS = 3
+"""How often a sweep restarts its process pool after a worker died before it gives the rest up."""
+
+
 def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: int | None = None,
               command: str | None = None,
-              on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Run jobs in ``workers`` local processes (in this process when ``workers == 1``)."""
+              on_result: Callable[[dict[str, Any]], None] | None = None,
+              runner: Callable[..., dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Run jobs in ``workers`` local processes (in this process when ``workers == 1``).
+
+    A worker that dies (killed by the system, e.g. for memory) breaks the whole pool: the jobs
+    not finished then are run again in a new pool, up to :data:`POOL_RESTARTS` times (the one
+    that was running resumes from its last checkpoint: its lock is stale), then reported failed.
+    ``runner`` replaces :func:`run_job` (a module-level function, for tests).
+    """
+    run = runner or run_job
     threads = threads_per_worker(threads)
     out: list[dict[str, Any]] = []
     if workers <= 1:
         for job in jobs:
-            r = run_job(job, results, threads, command)
+            r = run(job, results, threads, command)
             out.append(r)
             if on_result:
                 on_result(r)
         return out
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(os.getpid(),)) as pool:
-        futures = [pool.submit(run_job, dataclasses.asdict(j), results, threads, command) for j in jobs]
-        try:
-            for fut in as_completed(futures):
-                r = fut.result()
-                out.append(r)
-                if on_result:
-                    on_result(r)
-        except BaseException:  # a stopped sweep starts no queued job (the running ones finish)
-            for fut in futures:
-                fut.cancel()
-            raise
+    pending = list(jobs)
+    for attempt in range(POOL_RESTARTS + 1):
+        unfinished: list[Job] = []
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                 initargs=(os.getpid(),)) as pool:
+            futures = {pool.submit(run, dataclasses.asdict(j), results, threads, command): j for j in pending}
+            try:
+                for fut in as_completed(futures):
+                    try:
+                        r = fut.result()
+                    except BrokenProcessPool:
+                        unfinished.append(futures[fut])
+                        continue
+                    out.append(r)
+                    if on_result:
+                        on_result(r)
+            except BaseException:  # a stopped sweep starts no queued job (the running ones finish)
+                for fut in futures:
+                    fut.cancel()
+                raise
+        if not unfinished:
+            break
+        pending = sorted(unfinished, key=jobs.index)  # the plan's (seed-major) order
+        if attempt < POOL_RESTARTS:
+            print(f"sweep: a worker process died (killed by the system, e.g. out of memory); starting a new pool "
+                  f"for the {len(pending)} unfinished job(s) (restart {attempt + 1} of {POOL_RESTARTS}); the "
+                  "interrupted job resumes from its last checkpoint", file=sys.stderr, flush=True)
+            continue
+        for job in pending:
+            r = {"job": job.key, "status": "failed",
+                 "error": f"its worker process died and the pool was restarted {POOL_RESTARTS} times; run the sweep "
+                          "again to resume it (check memory: dmesg, --workers 1)"}
+            out.append(r)
+            if on_result:
+                on_result(r)
     return out
 
 

@@ -271,3 +271,41 @@ def test_a_full_disk_stops_the_sweep_with_one_line(tmp_path, capsys, monkeypatch
     monkeypatch.undo()
     out = sweep(spec, res, progress=False)  # space freed: the same sweep runs everything
     assert out["completed"] == 3 and out["skipped"] == 0
+
+
+# -- a worker that dies ------------------------------------------------------------------
+def _seed_of(job) -> int:
+    return int(job["params"]["trainer"]["seed"])
+
+
+def _die_once(job, results, threads, command):
+    """A job runner whose worker is killed (SIGKILL, as the OOM killer does) the first time seed 1 runs."""
+    marker = Path(results) / f"died-{_seed_of(job)}"
+    if _seed_of(job) == 1 and not marker.exists():
+        marker.touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return {"job": str(_seed_of(job)), "status": "completed"}
+
+
+def _always_die(job, results, threads, command):
+    if _seed_of(job) == 1:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return {"job": str(_seed_of(job)), "status": "completed"}
+
+
+def test_a_killed_worker_restarts_the_pool_and_the_sweep_goes_on(tmp_path, capsys, monkeypatch):
+    import offshift.sweep as sw
+
+    jobs, _ = plan(load_spec(write_spec(tmp_path / "s.toml", seeds=(0, 1, 2))), tmp_path / "res")
+    (tmp_path / "res").mkdir()
+    seen = []
+    out = sw.run_local(jobs, str(tmp_path / "res"), workers=2, runner=_die_once, on_result=seen.append)
+    assert sorted(r["job"] for r in out) == ["0", "1", "2"] and all(r["status"] == "completed" for r in out)
+    assert seen == out and "a worker process died" in capsys.readouterr().err
+    # a job that kills its worker every time is given up after the restarts, the others finish
+    monkeypatch.setattr(sw, "POOL_RESTARTS", 1)
+    out = sw.run_local(jobs, str(tmp_path / "res"), workers=2, runner=_always_die)
+    by_status = {r["status"] for r in out if r["job"] != jobs[1].key}
+    assert {r["job"] for r in out if r["status"] == "completed"} == {"0", "2"} and by_status == {"completed"}
+    failed = [r for r in out if r["status"] == "failed"]
+    assert [r["job"] for r in failed] == [jobs[1].key] and "worker process died" in failed[0]["error"]
