@@ -514,6 +514,10 @@ def _job(members: Sequence[Mapping[str, Any]]) -> Job:
 
 
 # -- running one job --------------------------------------------------------------------
+LOCK_WRITE_GRACE_S = 60.0
+"""An unreadable (empty or partly written) lock file older than this is taken as stale."""
+
+
 class _Lock:
     """An exclusive lock file; a lock left by a dead process on this host is taken over."""
 
@@ -543,8 +547,15 @@ class _Lock:
     def _stale(self) -> bool:
         try:
             info = json.loads(self.path.read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
-            return False  # being written right now, or just removed
+        except FileNotFoundError:
+            return False  # just removed
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            # Being written right now -- or left empty by a process that died between creating
+            # and writing it: that one is stale once it is older than any write could take.
+            try:
+                return time.time() - self.path.stat().st_mtime > LOCK_WRITE_GRACE_S
+            except FileNotFoundError:
+                return False
         if info.get("host") != socket.gethostname():
             return False
         try:

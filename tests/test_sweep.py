@@ -309,3 +309,21 @@ def test_a_killed_worker_restarts_the_pool_and_the_sweep_goes_on(tmp_path, capsy
     assert {r["job"] for r in out if r["status"] == "completed"} == {"0", "2"} and by_status == {"completed"}
     failed = [r for r in out if r["status"] == "failed"]
     assert [r["job"] for r in failed] == [jobs[1].key] and "worker process died" in failed[0]["error"]
+
+
+def test_a_lock_left_empty_by_a_dead_process_goes_stale_after_the_grace_period(tmp_path):
+    from offshift.sweep import LOCK_WRITE_GRACE_S, _Lock
+
+    path = tmp_path / "run" / ".lock"
+    path.parent.mkdir()
+    path.write_text("")  # created, then the process died before writing its pid
+    assert not _Lock(path).acquire()  # young: perhaps being written right now
+    old = time.time() - LOCK_WRITE_GRACE_S - 5
+    os.utime(path, (old, old))
+    lock = _Lock(path)
+    assert lock.acquire() and json.loads(path.read_text())["pid"] == os.getpid()
+    lock.release()
+    assert not path.exists()
+    path.write_text('{"pid": 1, "host": "elsewhere"}')  # another host's lock is never taken over
+    os.utime(path, (old, old))
+    assert not _Lock(path).acquire()
