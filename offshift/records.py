@@ -52,6 +52,10 @@ class RecordError(OffshiftError):
     """A run record file is missing, unreadable or not a run record."""
 
 
+class RecordReadError(RecordError):
+    """The file could not be read now (an I/O or permission error): not evidence that it is damaged."""
+
+
 # -- pieces -----------------------------------------------------------------------------
 @dataclass(frozen=True, kw_only=True)
 class EvalPoint:
@@ -244,7 +248,9 @@ class RunRecord:
             raw = json.loads(path.read_text())
         except FileNotFoundError:
             raise RecordError(f"{path}: no such run record") from None
-        except (OSError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        except OSError as exc:  # the file may be fine: the disk or the permissions failed
+            raise RecordReadError(f"{path}: cannot read the run record now ({exc.strerror or exc})") from None
+        except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
             raise RecordError(f"{path}: not a readable run record ({exc})") from None
         except RecursionError:
             raise RecordError(f"{path}: not a run record (nested too deeply)") from None

@@ -89,6 +89,8 @@ def sign_flip_pvalues(d: np.ndarray, *, seed: int = 0) -> np.ndarray:
     over B = 50,000 seeded random sign vectors, which is also valid.
     """
     d = np.atleast_2d(np.asarray(d, dtype=np.float64))  # [cells, n]
+    if not np.isfinite(d).all():  # a NaN would compare false everywhere and give p = 0
+        raise ValueError("sign_flip_pvalues: the differences must be finite")
     cells, n = d.shape
     if n == 0:
         return np.ones(cells)

@@ -451,7 +451,8 @@ def _record_done(results: Path, entry: Mapping[str, Any], cache: dict[Path, _Sca
 
     Entries name the folder and the policy index; newer ones also the record's own run key.
     """
-    from offshift.records import RecordError, RunRecord
+    from offshift.atomic import OutputError
+    from offshift.records import RecordError, RecordReadError, RunRecord
 
     rel, policy = entry.get("record"), entry.get("policy_index")
     if not isinstance(rel, str) or Path(rel).is_absolute() or ".." in Path(rel).parts or not isinstance(policy, int):
@@ -462,6 +463,8 @@ def _record_done(results: Path, entry: Mapping[str, Any], cache: dict[Path, _Sca
         for f in sorted(folder.glob("*.json")) if folder.is_dir() else ():
             try:
                 rec = RunRecord.load(f)
+            except RecordReadError as exc:  # never set aside a record the disk failed to read
+                raise OutputError(f"{exc}; it is left as it is: fix the cause and run the sweep again") from None
             except RecordError:
                 scan.damaged.append(f)
                 continue

@@ -64,6 +64,29 @@ def test_damaged_record_is_trained_again(tmp_path):
     assert len(load_records([res / "runs"])) == 2  # the damaged file was rewritten, complete
 
 
+def test_a_record_the_disk_cannot_read_is_never_set_aside(tmp_path, capsys, monkeypatch):
+    """EIO on a record is not damage: the sweep stops with one line and leaves the file as it is."""
+    from offshift import records as R
+
+    spec, res = write_spec(tmp_path / "s.toml", shifts=(0.0, 8.0)), tmp_path / "res"
+    sweep(spec, res, progress=False)
+    victim = sorted(res.glob("runs/*/records/*.json"))[1]
+    before = victim.read_bytes()
+    real = Path.read_text
+
+    def failing(self, *a, **kw):
+        if self == victim:
+            raise OSError(errno.EIO, "Input/output error")
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(R.Path, "read_text", failing)
+    code, _, err = run_cli(["sweep", str(spec), "--results", str(res)], capsys)
+    assert_one_line_error(code, err, "sweep", "cannot read the run record now (Input/output error)")
+    assert victim.name in err
+    monkeypatch.undo()
+    assert victim.read_bytes() == before and not list(res.glob("runs/*/records/*.damaged"))
+
+
 @pytest.mark.slow
 def test_kill_9_of_a_two_worker_sweep_takes_its_workers_with_it(tmp_path):
     spec = write_spec(tmp_path / "s.toml", seeds=(0, 1, 2, 3), steps=3000, checkpoint_every=20)

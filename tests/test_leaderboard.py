@@ -476,3 +476,12 @@ def test_pooled_verdict_decides_what_no_cell_can():
     assert one_task["+8"].verdict.startswith("not judged")
     few = [r for r in recs if r.seed < 1]
     assert {a.shift: a for a in build_aggregates(build_rows(few)[0], reps=200)}["+8"].verdict == "not judged: n < 5"
+
+
+def test_sign_flip_refuses_non_finite_differences():
+    """A NaN compares false with every flipped sum, which would read as p = 0: refused instead."""
+    from offshift import stats
+
+    for bad in ([1.0, float("nan"), 2.0], [1.0, float("inf")]):
+        with pytest.raises(ValueError, match="finite"):
+            stats.sign_flip_pvalues(np.array(bad))
