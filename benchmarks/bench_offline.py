@@ -186,15 +186,32 @@ def batches(batch_size: int, members: int, n: int = 8):
     ]
 
 
-def offshift_rate(algo: str, preset: str, members: int, seconds: float, compile: bool = False) -> float:
+def offshift_rate(algo: str, preset: str, members: int, seconds: float, compile: bool = False,
+                  device: str = "cpu") -> float:
+    import dataclasses
+
+    import torch
+
     from offshift.algos.registry import Spaces
 
     mod, cfg = offshift_config(algo, preset, compile)
     spaces = Spaces(obs_shape=(OBS_DIM,), discrete=False, action_dim=ACT_DIM, action_low=(-1.0,) * ACT_DIM,
                     action_high=(1.0,) * ACT_DIM)
-    agent = mod.make(cfg, spaces, members=members, seed=0)
-    data = batches(cfg.batch_size, members)
-    return rate(lambda i: agent.update(data[i % len(data)]), seconds)
+    agent = mod.make(cfg, spaces, members=members, seed=0, device=device)
+    data = [dataclasses.replace(b, **{f.name: getattr(b, f.name).to(device) for f in dataclasses.fields(b)
+                                      if isinstance(getattr(b, f.name), torch.Tensor)})
+            for b in batches(cfg.batch_size, members)]
+    if device == "cpu":
+        return rate(lambda i: agent.update(data[i % len(data)]), seconds)
+
+    def step(i: int) -> None:  # an accelerator runs asynchronously: every 20th update waits for it
+        agent.update(data[i % len(data)])
+        if i % 20 == 19:
+            torch.cuda.synchronize()
+
+    r = rate(step, seconds, warmup=20)
+    torch.cuda.synchronize()
+    return r
 
 
 def mlp_macs(sizes: list[int]) -> int:
@@ -404,6 +421,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--d3rlpy-python", default=None, help="python of a venv with d3rlpy (else $D3RLPY_PYTHON)")
     p.add_argument("--d3rlpy-worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--no-pin", action="store_true", help="with --threads 1, do not pin the process to one CPU")
+    p.add_argument("--device", default="cpu", help="cuda: only the updates/s table, on the GPU")
     p.add_argument("--slices", default=None, metavar="KIB,KIB,...",
                    help="only compare CQL small's row-slice sizes (common.CPU_SLICE_BYTES, in KiB), alternated")
     args = p.parse_args(argv)
@@ -418,6 +436,15 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({k: d3rlpy_rate(*k.split("/"), args.seconds) for k in keys}))
         return
 
+    if args.device != "cpu":
+        print(f"torch {torch.__version__}, device {args.device} ({torch.cuda.get_device_name(args.device)})")
+        for algo in ("bcq", "cql"):
+            for preset in presets:
+                r1 = offshift_rate(algo, preset, 1, args.seconds, device=args.device)
+                rm = offshift_rate(algo, preset, args.members, args.seconds, device=args.device)
+                print(f"{algo}/{preset:<6} {r1:8.1f} upd/s (M=1) {rm:8.1f} upd/s (M={args.members}): "
+                      f"t(M)/t(1) = {r1 / rm:.2f}")
+        return
     if args.slices:
         compare_slices([int(k) << 10 for k in args.slices.split(",")], [1, args.members], args.seconds)
         return

@@ -23,6 +23,8 @@ def tiny_config(mod: Any, **overrides: Any) -> Any:
     if mod is bcq:
         base = dict(actor_hidden=(16, 16), critic_hidden=(16, 16), vae_hidden=(16, 16), batch_size=32,
                     num_sampled_actions=4, num_eval_actions=8)
+    elif mod.__name__.endswith(".iql"):
+        base = dict(actor_hidden=(16, 16), critic_hidden=(16, 16), value_hidden=(16, 16), batch_size=32)
     else:
         base = dict(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_size=32, num_random=3, policy_eval_start=0)
     return mod.Config(**{**base, **overrides})

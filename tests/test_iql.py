@@ -16,13 +16,11 @@ from offshift.algos.registry import Spaces
 from offshift.buffer import Buffer, reward_columns
 from offshift.errors import ConfigError
 
-from offline_utils import SPACES, buffer_for, network_params, random_transitions, roundtrip, snapshot
-
-TINY = dict(actor_hidden=(16, 16), critic_hidden=(16, 16), value_hidden=(16, 16), batch_size=32)
+from offline_utils import SPACES, buffer_for, network_params, random_transitions, roundtrip, snapshot, tiny_config
 
 
 def tiny(**overrides) -> iql.Config:
-    return iql.Config(**{**TINY, **overrides})
+    return tiny_config(iql, **overrides)
 
 
 def run_updates(agent, buf, n):

@@ -1,0 +1,92 @@
+"""The CUDA path: the same algorithms, vectorized members and trainer on a GPU (marked ``gpu``).
+
+Skipped where torch sees no CUDA device (every CPU machine, CI included); run with
+``python -m pytest -m gpu tests/test_gpu.py`` or ``benchmarks/gpu_check.sh`` on a GPU.
+CUDA draws other random numbers than the CPU, so these tests check the GPU against itself
+(member == single run, the same seed gives the same numbers) and against the CPU only where
+no noise is drawn (one critic forward).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from offshift.algos import bcq, cql, iql, td3
+from offshift.algos.registry import Spaces, make_config, spec
+from offshift.buffer import Batch, Buffer, reward_columns
+
+from offline_utils import SPACES, random_transitions, tiny_config
+
+# OFFSHIFT_GPU_TEST_DEVICE=cpu runs these checks' logic on the CPU (how they were checked without a GPU).
+DEVICE = os.environ.get("OFFSHIFT_GPU_TEST_DEVICE", "cuda")
+pytestmark = [pytest.mark.gpu,
+              pytest.mark.skipif(DEVICE == "cuda" and not torch.cuda.is_available(), reason="needs a CUDA device")]
+
+OFFLINE = {"bcq": bcq, "cql": cql, "iql": iql}
+
+
+def _updates(agent, buf: Buffer, batch: int, n: int) -> list[dict[str, torch.Tensor]]:
+    return [agent.update(buf.sample(batch)) for _ in range(n)]
+
+
+def _buffer(data, shifts, seed: int) -> Buffer:
+    return Buffer.from_transitions(data, reward_columns(data, shifts), device=DEVICE, seed=seed)
+
+
+@pytest.mark.parametrize("name", sorted(OFFLINE))
+def test_member_of_a_gpu_sweep_is_its_single_run(name):
+    mod = OFFLINE[name]
+    cfg = tiny_config(mod)
+    data = random_transitions(300, seed=1)
+    shifts = [0.0, 5.0]
+    sweep = mod.make(cfg, SPACES, members=2, seed=7, device=DEVICE)
+    m_sweep = _updates(sweep, _buffer(data, shifts, 11), cfg.batch_size, 20)
+    for m, b in enumerate(shifts):
+        single = mod.make(cfg, SPACES, members=1, seed=7, device=DEVICE)
+        m_single = _updates(single, _buffer(data, [b], 11), cfg.batch_size, 20)
+        for k, v in m_single[-1].items():
+            if v.dim() and v.shape[0] == 1:
+                torch.testing.assert_close(m_sweep[-1][k][m], v[0], rtol=1e-4, atol=1e-4, msg=f"{name} {k}")
+
+
+@pytest.mark.parametrize("name", sorted(OFFLINE))
+def test_same_seed_same_numbers_on_the_gpu(name):
+    mod = OFFLINE[name]
+    cfg = tiny_config(mod)
+    data = random_transitions(300, seed=2)
+    runs = []
+    for _ in range(2):
+        agent = mod.make(cfg, SPACES, members=2, seed=3, device=DEVICE)
+        runs.append([{k: v.cpu() for k, v in m.items()}
+                     for m in _updates(agent, _buffer(data, [0.0, 8.0], 5), cfg.batch_size, 10)])
+    for a, b in zip(*runs, strict=True):
+        for k in a:
+            assert torch.equal(a[k], b[k]), k
+
+
+def test_critic_forward_matches_the_cpu():
+    cfg = tiny_config(cql)
+    cpu = cql.make(cfg, SPACES, members=2, seed=0)
+    gpu = cql.make(cfg, SPACES, members=2, seed=0, device=DEVICE)
+    obs, act = torch.randn(1, 32, SPACES.obs_dim), torch.rand(2, 32, SPACES.action_dim) * 2 - 1
+    torch.testing.assert_close(gpu.q_values(obs.to(DEVICE), act.to(DEVICE)).cpu(), cpu.q_values(obs, act),
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_td3_family_updates_on_the_gpu():
+    spaces = Spaces(obs_shape=(5,), discrete=False, action_dim=2, action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    for kind in ("td3", "rrs", "bootstrapped-td3"):
+        cfg = make_config(spec(kind, kind="online"), "small", {"batch_size": 16})
+        agent = td3.make(cfg, spaces, seed=0, device=DEVICE)
+        g = torch.Generator().manual_seed(0)
+        K = agent.members
+        batch = Batch(observations=torch.randn(16, 5, generator=g), actions=torch.rand(16, 2, generator=g) * 2 - 1,
+                      rewards=torch.randn(16, K, generator=g), next_observations=torch.randn(16, 5, generator=g),
+                      terminations=torch.zeros(16),
+                      masks=torch.ones(16, K) if kind == "bootstrapped-td3" else None)
+        for _ in range(3):
+            metrics = agent.update(batch)
+        assert all(torch.isfinite(v).all() for v in metrics.values()), kind
