@@ -231,9 +231,10 @@ def evaluate(
     """Run ``episodes`` episodes of each of ``num_policies`` policies; return raw returns and lengths.
 
     ``act_fn`` maps observations ``[P, W, *obs]`` (float32 on ``device``) to actions
-    ``[P, W, *act]``, where ``W = min(episodes, max(1, max_envs // P))`` sub-envs run per
-    policy. It is called under ``torch.no_grad()``. Box actions are clipped to the action
-    space's bounds; Discrete actions are cast to int64.
+    ``[P, W, *act]``, where ``W = min(episodes, max_envs)`` envs run per policy. W does not
+    depend on P, so a policy's episodes (and the act noise it draws per slot) are the same
+    however many policies are evaluated beside it. It is called under ``torch.no_grad()``. Box
+    actions are clipped to the action space's bounds; Discrete actions are cast to int64.
     """
     from gymnasium.spaces import Box, Discrete
 
@@ -241,20 +242,21 @@ def evaluate(
         raise ConfigError(f"num_policies, episodes and max_envs must be >= 1, got {num_policies}, "
                           f"{episodes}, {max_envs}")
     P, E = int(num_policies), int(episodes)
-    W = min(E, max(1, max_envs // P))
+    W = min(E, max_envs)
     n = P * W
     seeds = episode_seeds(seed, E)
     device = torch.device(device)
     t0 = time.perf_counter()
 
-    first = make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)
-    name = env_name(env, first)
     # One env per slot, stepped in a plain loop: only the slots whose episode is still running
     # (a vector env would step the idle ones too, and pay its autoreset and info bookkeeping).
-    envs = [first] + [make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)
-                      for _ in range(n - 1)]
-    act_space, obs_space = first.action_space, first.observation_space
+    envs: list[Any] = []
     try:
+        for _ in range(n):
+            envs.append(make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps))
+        first = envs[0]
+        name = env_name(env, first)
+        act_space, obs_space = first.action_space, first.observation_space
         if obs_space.shape is None or not isinstance(obs_space, (Box, Discrete)):  # Dict, Tuple, Text, ...
             raise ConfigError(f"evaluate supports array observations (Box, Discrete), got {obs_space}")
         obs_shape = tuple(obs_space.shape)
@@ -309,7 +311,10 @@ def evaluate(
                     active[i] = False
     finally:
         for e in envs:
-            e.close()
+            try:
+                e.close()
+            except Exception:  # noqa: BLE001 - one env failing to close must not leave the others open
+                pass
     assert not np.isnan(returns).any() and (lengths > 0).all()
     return EvalResult(
         env_id=name,

@@ -504,12 +504,14 @@ def build_aggregates(rows: Sequence[Row], *, reps: int = BOOTSTRAP_REPS,
                 p_imp = stats.probability_of_improvement_ci([a for a, _ in pairs], [b for _, b in pairs],
                                                             reps=min(reps, 2000))
             diffs = [_paired_diffs(r, base_rows[r.key.task]) for r in grp if r.key.task in base_rows]
-            test = stats.stratified_paired(diffs) if diffs else None
             with_pairs = sum(1 for d in diffs if d.size)
-            if test is None:
+            test = stats.stratified_paired(diffs) if with_pairs else None
+            if not diffs:
                 verdict = "no baseline"
+            elif test is None:
+                verdict = "not judged: no pairs"
             elif with_pairs < MIN_AGG_TASKS:
-                verdict = f"not judged: {with_pairs} task with pairs" if with_pairs == 1 else "not judged: no pairs"
+                verdict = "not judged: 1 task with pairs"
             elif test[1] < stats.MIN_PAIRS:
                 verdict = f"not judged: n < {stats.MIN_PAIRS}"
             else:

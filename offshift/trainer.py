@@ -93,7 +93,7 @@ class TrainerConfig:
     updates_per_step: int = 1
     """Gradient updates per trainer step (after ``update_after``)."""
     max_eval_envs: int = 64
-    """Sub-envs of the evaluation vector env (all policies together)."""
+    """Evaluation envs per policy (episodes beyond it run one after another)."""
     batch_size: InitVar[int | None] = None
     """Only for a Trainer driven by hand with an agent that has no algorithm config (a test's
     stub). Not a field: a run's batch size is its algorithm config's ``batch_size``, which the

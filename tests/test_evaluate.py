@@ -173,3 +173,46 @@ def test_normalized_score_uses_mean_raw_return():
                    max_episode_steps=50)
     assert res.normalized_scores[0] == pytest.approx(100 * 50.0 / 1000.0)
     assert res.normalized_scores[1] == pytest.approx(100 * np.mean(res.returns[1]) / 1000.0)
+
+
+def _noisy_policy(seed: int):
+    """Pendulum torques from the observation plus noise drawn per call for every slot, as BCQ's
+    candidate sampling draws it ([W, ...], shared by the policies)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        noise = torch.randn(obs.shape[1], 1, generator=g)  # [W, 1]
+        return (obs[..., :1] + noise[None]).clamp(-2, 2)
+
+    return act
+
+
+def test_a_policys_episodes_do_not_depend_on_how_many_policies_run_beside_it():
+    alone = evaluate(_noisy_policy(0), "Pendulum-v1", num_policies=1, episodes=10, seed=3, max_envs=64,
+                     max_episode_steps=20)
+    crowded = evaluate(_noisy_policy(0), "Pendulum-v1", num_policies=12, episodes=10, seed=3, max_envs=64,
+                       max_episode_steps=20)  # 12 x 10 slots: more than 64 in all
+    assert crowded.returns[0] == alone.returns[0] and crowded.lengths[0] == alone.lengths[0]
+
+
+def test_envs_built_before_a_failure_are_closed():
+    made, closed = [], []
+
+    class Env(gym.Env):
+        observation_space = spaces.Box(-1, 1, (2,))
+        action_space = spaces.Box(-1, 1, (1,))
+
+        def close(self):
+            closed.append(self)
+            if len(closed) == 1:
+                raise RuntimeError("close failed")  # one env failing to close leaves no other open
+
+    def factory():
+        if len(made) == 3:
+            raise RuntimeError("no fourth env")
+        made.append(Env())
+        return made[-1]
+
+    with pytest.raises(RuntimeError, match="no fourth env"):
+        evaluate(lambda o: torch.zeros(*o.shape[:2], 1), factory, num_policies=1, episodes=5)
+    assert len(made) == 3 and set(map(id, closed)) == set(map(id, made))

@@ -474,6 +474,9 @@ def test_pooled_verdict_decides_what_no_cell_can():
     assert aggs["-8"].verdict == "no difference shown" and aggs["0"].verdict == "baseline"
     one_task = {a.shift: a for a in build_aggregates([r for r in rows if r.key.task == "offshift/a-v0"], reps=200)}
     assert one_task["+8"].verdict.startswith("not judged")
+    disjoint = [r for r in recs if (r.shift == 0.0 and r.seed < 2) or (r.shift != 0.0 and r.seed >= 2)]
+    no_pairs = {a.shift: a for a in build_aggregates(build_rows(disjoint)[0], reps=200)}["+8"]
+    assert no_pairs.verdict == "not judged: no pairs" and no_pairs.diff is None and no_pairs.p is None
     few = [r for r in recs if r.seed < 1]
     assert {a.shift: a for a in build_aggregates(build_rows(few)[0], reps=200)}["+8"].verdict == "not judged: n < 5"
 
