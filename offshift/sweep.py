@@ -677,7 +677,18 @@ def threads_per_worker(threads: int | None = None) -> int:
     return 1
 
 
-def _worker_init(parent: int) -> None:
+_STARTED: Any = None
+"""In a pool worker: the queue on which it says which job (its index in the pool's list) it starts."""
+
+
+def _run_started(index: int, runner: Callable[..., dict[str, Any]], *args: Any) -> dict[str, Any]:
+    """Say that job ``index`` starts (so a pool broken by a dying worker can tell who ran), then run it."""
+    if _STARTED is not None:
+        _STARTED.put(index)
+    return runner(*args)
+
+
+def _worker_init(parent: int, started: Any = None) -> None:
     """Make a pool worker die with the sweep that started it.
 
     A ``kill -9`` of the sweep gives its pool no chance to stop the workers, and the jobs
@@ -707,10 +718,12 @@ def _worker_init(parent: int) -> None:
     if os.getppid() != parent:
         os._exit(1)
     threading.Thread(target=watch, name="offshift-parent-watch", daemon=True).start()
+    global _STARTED
+    _STARTED = started
 
 
 POOL_RESTARTS = 3
-"""How often a sweep restarts its process pool after a worker died before it gives the rest up."""
+"""How often a job may kill the worker it runs alone in before the sweep reports it failed."""
 
 
 def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: int | None = None,
@@ -719,9 +732,11 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
               runner: Callable[..., dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Run jobs in ``workers`` local processes (in this process when ``workers == 1``).
 
-    A worker that dies (killed by the system, e.g. for memory) breaks the whole pool: the jobs
-    not finished then are run again in a new pool, up to :data:`POOL_RESTARTS` times (the one
-    that was running resumes from its last checkpoint: its lock is stale), then reported failed.
+    A worker that dies (killed by the system, e.g. for memory) breaks the whole pool, and the
+    pool terminates the other running jobs. Those that were running are then run again one at a
+    time, each in a pool of its own (resuming from their checkpoints: their locks are stale); a
+    job that kills its lone worker :data:`POOL_RESTARTS` times is reported failed, and the rest go
+    on in a shared pool again.
     ``runner`` replaces :func:`run_job` (a module-level function, for tests).
     """
     run = runner or run_job
@@ -735,15 +750,20 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
                 on_result(r)
         return out
     import multiprocessing as mp
+    import queue as queue_mod
+    from collections import Counter
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    pending = list(jobs)
-    for attempt in range(POOL_RESTARTS + 1):
+    ctx = mp.get_context("spawn")
+
+    def pool_run(batch: list[Job], n_workers: int, started_q: Any) -> tuple[list[Job], list[Job]]:
+        """Run ``batch``. Returns what a broken pool left unfinished, and which of those had started."""
         unfinished: list[Job] = []
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                                 initargs=(os.getpid(),)) as pool:
-            futures = {pool.submit(run, dataclasses.asdict(j), results, threads, command): j for j in pending}
+        with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(os.getpid(), started_q)) as pool:
+            futures = {pool.submit(_run_started, i, run, dataclasses.asdict(j), results, threads, command): j
+                       for i, j in enumerate(batch)}
             try:
                 for fut in as_completed(futures):
                     try:
@@ -758,21 +778,44 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
                 for fut in futures:
                     fut.cancel()
                 raise
-        if not unfinished:
-            break
-        pending = sorted(unfinished, key=jobs.index)  # the plan's (seed-major) order
-        if attempt < POOL_RESTARTS:
-            print(f"sweep: a worker process died (killed by the system, e.g. out of memory); starting a new pool "
-                  f"for the {len(pending)} unfinished job(s) (restart {attempt + 1} of {POOL_RESTARTS}); the "
-                  "interrupted job resumes from its last checkpoint", file=sys.stderr, flush=True)
-            continue
-        for job in pending:
-            r = {"job": job.key, "status": "failed",
-                 "error": f"its worker process died and the pool was restarted {POOL_RESTARTS} times; run the sweep "
-                          "again to resume it (check memory: dmesg, --workers 1)"}
-            out.append(r)
-            if on_result:
-                on_result(r)
+        began: set[int] = set()
+        while True:
+            try:
+                began.add(started_q.get_nowait())
+            except queue_mod.Empty:
+                break
+        order = {id(j): n for n, j in enumerate(jobs)}
+        unfinished.sort(key=lambda j: order[id(j)])  # the plan's (seed-major) order
+        ran = [j for j in unfinished if any(batch[i] is j for i in began)]
+        return unfinished, ran
+
+    deaths: Counter[str] = Counter()
+    pending = list(jobs)
+    # A manager's queue: a worker's "started" reaches it before the job runs, even if the worker is then killed.
+    with ctx.Manager() as manager:
+        started_q = manager.Queue()
+        while pending:
+            unfinished, ran = pool_run(pending, workers, started_q)
+            if not unfinished:
+                break
+            # The pool broke: a worker died, and the pool took the other running jobs with it.
+            # Each job that was running is run again alone: one that dies there is the one to charge.
+            suspects = ran or unfinished  # none known: every unfinished job is a suspect
+            print(f"sweep: a worker process died (killed by the system, e.g. out of memory); the {len(suspects)} "
+                  f"job(s) that were running go on one at a time, then the other {len(unfinished) - len(suspects)}; "
+                  "an interrupted job resumes from its last checkpoint", file=sys.stderr, flush=True)
+            for job in suspects:
+                while pool_run([job], 1, started_q)[0]:  # it broke its own pool
+                    deaths[job.key] += 1
+                    if deaths[job.key] >= POOL_RESTARTS:
+                        r = {"job": job.key, "status": "failed",
+                             "error": f"its worker process died {POOL_RESTARTS} times when it ran alone; run the "
+                                      "sweep again to resume it (check memory: dmesg, --workers 1)"}
+                        out.append(r)
+                        if on_result:
+                            on_result(r)
+                        break
+            pending = [j for j in unfinished if not any(j is x for x in suspects)]
     return out
 
 

@@ -288,12 +288,16 @@ def _die_once(job, results, threads, command):
 
 
 def _always_die(job, results, threads, command):
-    if _seed_of(job) == 1:
+    """Seed 0 kills its worker every time, soon after it starts; the others take a while, so
+    they are running beside it when the pool breaks."""
+    if _seed_of(job) == 0:
+        time.sleep(0.3)
         os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(1.0)
     return {"job": str(_seed_of(job)), "status": "completed"}
 
 
-def test_a_killed_worker_restarts_the_pool_and_the_sweep_goes_on(tmp_path, capsys, monkeypatch):
+def test_a_killed_worker_restarts_the_pool_and_the_sweep_goes_on(tmp_path, capsys):
     import offshift.sweep as sw
 
     jobs, _ = plan(load_spec(write_spec(tmp_path / "s.toml", seeds=(0, 1, 2))), tmp_path / "res")
@@ -302,13 +306,20 @@ def test_a_killed_worker_restarts_the_pool_and_the_sweep_goes_on(tmp_path, capsy
     out = sw.run_local(jobs, str(tmp_path / "res"), workers=2, runner=_die_once, on_result=seen.append)
     assert sorted(r["job"] for r in out) == ["0", "1", "2"] and all(r["status"] == "completed" for r in out)
     assert seen == out and "a worker process died" in capsys.readouterr().err
-    # a job that kills its worker every time is given up after the restarts, the others finish
-    monkeypatch.setattr(sw, "POOL_RESTARTS", 1)
+
+
+def test_a_job_that_always_kills_its_worker_fails_alone(tmp_path):
+    """Only the job that dies when it runs alone is charged: the jobs the broken pool took with
+    it finish (review finding: they used to be failed with it)."""
+    import offshift.sweep as sw
+
+    jobs, _ = plan(load_spec(write_spec(tmp_path / "s.toml", seeds=(0, 1, 2, 3))), tmp_path / "res")
+    (tmp_path / "res").mkdir()
     out = sw.run_local(jobs, str(tmp_path / "res"), workers=2, runner=_always_die)
-    by_status = {r["status"] for r in out if r["job"] != jobs[1].key}
-    assert {r["job"] for r in out if r["status"] == "completed"} == {"0", "2"} and by_status == {"completed"}
+    done = sorted(r["job"] for r in out if r["status"] == "completed")
     failed = [r for r in out if r["status"] == "failed"]
-    assert [r["job"] for r in failed] == [jobs[1].key] and "worker process died" in failed[0]["error"]
+    assert done == ["1", "2", "3"] and [r["job"] for r in failed] == [jobs[0].key]
+    assert f"died {sw.POOL_RESTARTS} times when it ran alone" in failed[0]["error"]
 
 
 def test_a_lock_left_empty_by_a_dead_process_goes_stale_after_the_grace_period(tmp_path):
