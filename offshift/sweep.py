@@ -534,11 +534,7 @@ class _Lock:
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
-                if self._stale():
-                    try:
-                        self.path.unlink()
-                    except FileNotFoundError:
-                        pass
+                if self._stale() and self._take_over():
                     continue
                 return False
             with os.fdopen(fd, "w") as f:
@@ -546,6 +542,31 @@ class _Lock:
             self.held = True
             return True
         return False
+
+    def _take_over(self) -> bool:
+        """Remove a stale lock -- unless another sweep took it over since it was judged stale.
+
+        Judging and removing are two steps: sweep B could judge the old lock stale, sweep C take
+        it over, and B then remove C's fresh lock. So both happen under ``flock`` on the run
+        folder (no extra file), and the lock is judged again there. Returns whether it was removed.
+        """
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: judge and remove without the guard
+            fcntl = None  # type: ignore[assignment]
+        fd = os.open(self.path.parent, os.O_RDONLY)
+        try:
+            if fcntl is not None:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            if not self._stale():
+                return False  # taken over meanwhile (or gone): not ours to remove
+            try:
+                self.path.unlink()
+            except FileNotFoundError:
+                pass
+            return True
+        finally:
+            os.close(fd)  # closing releases the flock
 
     def _stale(self) -> bool:
         try:

@@ -338,3 +338,23 @@ def test_a_lock_left_empty_by_a_dead_process_goes_stale_after_the_grace_period(t
     path.write_text('{"pid": 1, "host": "elsewhere"}')  # another host's lock is never taken over
     os.utime(path, (old, old))
     assert not _Lock(path).acquire()
+
+
+def test_a_stale_lock_taken_over_meanwhile_is_not_removed_again(tmp_path):
+    """Sweep B judges a dead process's lock stale; sweep C takes it over first; B must then not
+    remove C's fresh lock (both would run the job)."""
+    import socket
+
+    from offshift.sweep import _Lock
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    path = tmp_path / "run" / ".lock"
+    path.parent.mkdir()
+    path.write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(), "time": 0}))
+    b, c = _Lock(path), _Lock(path)
+    assert b._stale()  # B's judgement, before C acts
+    assert c.acquire()  # C takes the stale lock over
+    assert not b._take_over() and json.loads(path.read_text())["pid"] == os.getpid()
+    assert not b.acquire()  # and B finds the job busy
+    c.release()
