@@ -421,8 +421,29 @@ def plan(spec: SweepSpec, results: str | os.PathLike[str], only: Mapping[str, Se
     # (a few seeds of everything) rather than every seed of the first cells.
     ordered = sorted(groups.values(), key=lambda members: members[0]["seed"])  # stable within a seed
     for members in ordered:
-        todo.append(dataclasses.replace(_job(members), allow_reshift=spec.allow_reshift))
+        for part in _keep_started_modes(members, Path(results)):
+            todo.append(dataclasses.replace(_job(part), allow_reshift=spec.allow_reshift))
     return todo, skipped
+
+
+def _keep_started_modes(members: list[dict[str, Any]], results: Path) -> list[list[dict[str, Any]]]:
+    """An offline group's members, split where a terminal mode has a job of its own under way.
+
+    Sweeps before per-member terminal modes ran one job per mode; a mode whose single-mode job
+    folder already holds checkpoints stays that job, so that it resumes instead of starting
+    over inside the merged one (the members' run keys are the same either way).
+    """
+    modes = list(dict.fromkeys(m.get("terminal_mode") for m in members))
+    if members[0]["kind"] != "offline" or len(modes) < 2:
+        return [members]
+    from offshift.trainer import list_checkpoints
+
+    started: list[list[dict[str, Any]]] = []
+    rest: list[list[dict[str, Any]]] = []
+    for mode in modes:
+        part = [m for m in members if m["terminal_mode"] == mode]
+        (started if list_checkpoints(results / "runs" / _job(part).key) else rest).append(part)
+    return started + ([[m for part in rest for m in part]] if rest else [])
 
 
 def _index_entry(path: Path) -> dict[str, Any] | None:

@@ -358,3 +358,20 @@ def test_a_stale_lock_taken_over_meanwhile_is_not_removed_again(tmp_path):
     assert not b._take_over() and json.loads(path.read_text())["pid"] == os.getpid()
     assert not b.acquire()  # and B finds the job busy
     c.release()
+
+
+def test_a_single_mode_job_under_way_from_an_older_sweep_resumes_as_it_was(tmp_path):
+    """Older sweeps ran one job per terminal mode; a mode whose job folder holds checkpoints keeps
+    that job (and its folder) instead of starting over inside the merged one (review finding)."""
+    spec_path = write_spec(tmp_path / "s.toml", seeds=(0, 1))
+    (old_plain, _), _ = plan(load_spec(spec_path), tmp_path / "res")  # terminal_modes = ["plain"]
+    ckpt = tmp_path / "res" / "runs" / old_plain.key / "checkpoints" / "step_000000010.pt"
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"")
+    spec_path.write_text(spec_path.read_text().replace('terminal_modes = ["plain"]',
+                                                       'terminal_modes = ["plain", "absorbing"]'))
+    jobs, _ = plan(load_spec(spec_path), tmp_path / "res")
+    assert [(j.params["trainer"]["seed"], j.params["terminal_mode"]) for j in jobs] == [
+        (0, "plain"), (0, "absorbing"), (1, ["plain"] * 2 + ["absorbing"] * 2)]
+    assert jobs[0].key == old_plain.key and set(jobs[0].run_keys) == set(old_plain.run_keys)
+    assert len(jobs[0].run_keys) == len(jobs[1].run_keys) == 2 and len(jobs[2].run_keys) == 4
