@@ -531,7 +531,8 @@ def build_aggregates(rows: Sequence[Row], *, reps: int = BOOTSTRAP_REPS,
     adjusted = stats.holm([p for i in judged if (p := out[i].p) is not None])
     for i, p_holm in zip(judged, adjusted, strict=True):
         a = out[i]
-        word = ("better" if (a.diff or 0.0) > 0 else "worse") if p_holm <= stats.ALPHA else "no difference shown"
+        word = ("better" if a.diff is not None and a.diff > 0 else "worse") if p_holm <= stats.ALPHA \
+            else "no difference shown"
         out[i] = dataclasses.replace(a, p_holm=float(p_holm), verdict=word)
     return out
 

@@ -101,6 +101,9 @@ class OfflineRunConfig:
             if mode not in TERMINAL_MODES:
                 raise ConfigError(f"terminal_mode must be one of {', '.join(TERMINAL_MODES)}, got '{mode}'")
         if len(set(zip(self.shifts, self.member_modes, strict=True))) != len(self.shifts):
+            if isinstance(self.terminal_mode, str):
+                raise ConfigError(f"shifts {list(self.shifts)} name one shift twice; each shift trains once "
+                                  "(one run key per shift)")
             pairs = [f"{m} {b:+g}" for b, m in zip(self.shifts, self.member_modes, strict=True)]
             raise ConfigError(f"shifts {pairs} name one (terminal mode, shift) twice; each trains once")
         for b in self.shifts:
@@ -183,10 +186,6 @@ def train_offline(
     check_reshift(data.meta, shifting=shifting, allow=allow_reshift, where=where)
     if len(data) == 0:
         raise DatasetError(f"{where}: dataset has no transitions; nothing to train on")
-    if isinstance(run.terminal_mode, str) and len(set(run.shifts)) != len(run.shifts):
-        raise ConfigError(
-            f"shifts {list(run.shifts)} name one shift twice; each shift trains once (one run key per shift)"
-        )
     env_id = run.env_id or data.meta.env_id
     if not env_id:
         raise ConfigError(f"{where}: dataset names no environment; pass --env")

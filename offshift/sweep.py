@@ -798,6 +798,7 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")
+    order = {id(j): n for n, j in enumerate(jobs)}
 
     def pool_run(batch: list[Job], n_workers: int, started_q: Any) -> tuple[list[Job], list[Job]]:
         """Run ``batch``. Returns what a broken pool left unfinished, and which of those had started."""
@@ -826,10 +827,9 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
                 began.add(started_q.get_nowait())
             except queue_mod.Empty:
                 break
-        order = {id(j): n for n, j in enumerate(jobs)}
         unfinished.sort(key=lambda j: order[id(j)])  # the plan's (seed-major) order
-        ran = [j for j in unfinished if any(batch[i] is j for i in began)]
-        return unfinished, ran
+        ran = {id(batch[i]) for i in began}
+        return unfinished, [j for j in unfinished if id(j) in ran]
 
     deaths: Counter[str] = Counter()
     pending = list(jobs)
@@ -857,7 +857,8 @@ def run_local(jobs: Sequence[Job], results: str, *, workers: int = 1, threads: i
                         if on_result:
                             on_result(r)
                         break
-            pending = [j for j in unfinished if not any(j is x for x in suspects)]
+            isolated = {id(j) for j in suspects}
+            pending = [j for j in unfinished if id(j) not in isolated]
     return out
 
 
