@@ -67,7 +67,7 @@ import bench_offline as BO  # noqa: E402  (offshift side: configs, batches, rate
 PINNED = None if "--no-pin" in sys.argv else BO.pin_to_one_cpu()
 
 OBS_DIM, ACT_DIM = BO.OBS_DIM, BO.ACT_DIM
-TCMALLOC = "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4"
+TCMALLOC = BO.TCMALLOC
 
 
 def load() -> str:
@@ -677,9 +677,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU (read at import)")
     args = p.parse_args(argv)
 
-    if args.tcmalloc and "tcmalloc" not in os.environ.get("LD_PRELOAD", ""):
-        env = dict(os.environ, LD_PRELOAD=TCMALLOC)
-        os.execve(sys.executable, [sys.executable, os.path.abspath(__file__), *(argv or sys.argv[1:])], env)
+    if args.tcmalloc:
+        BO.reexec_with_tcmalloc(__file__, argv)
 
     import torch
 

@@ -3,6 +3,7 @@
     python benchmarks/bench_offline.py                    # 1 thread, ~2 s per measurement
     python benchmarks/bench_offline.py --threads 2 --seconds 10
     python benchmarks/bench_offline.py --d3rlpy-python /path/to/venv/bin/python
+    python benchmarks/bench_offline.py --tcmalloc         # re-exec under LD_PRELOAD=libtcmalloc_minimal
 
 Prints, on Hopper-sized synthetic data (obs 11, action 3; every update gets a pre-sampled
 minibatch so that only the update is timed, for offshift and d3rlpy alike):
@@ -115,6 +116,24 @@ def pin_to_one_cpu(cpu: int | None = None) -> int:
 def load() -> str:
     l1, l5, l15 = os.getloadavg()
     return f"load {l1:.2f}/{l5:.2f}/{l15:.2f}"
+
+
+# gperftools' allocator (Debian/Ubuntu: libtcmalloc-minimal4). It changes no number, only how
+# fast the many short-lived activation buffers of an update are had: CQL small here, quiet
+# (load < 1, alternated twice in fresh processes): M=1 50.2/47.2 -> 53.6/54.9 upd/s,
+# M=6 8.9/8.6 -> 9.4/9.5; BCQ small mixed (M=1 212/234 -> 251/268, M=6 115/115 -> 97/128).
+TCMALLOC = "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4"
+
+
+def reexec_with_tcmalloc(script: str, argv: list[str] | None) -> None:
+    """Replace this process by ``script argv`` under ``LD_PRELOAD=TCMALLOC`` (once: a no-op
+    when it is preloaded already). The allocator must be there before the first allocation."""
+    if "tcmalloc" in os.environ.get("LD_PRELOAD", ""):
+        return
+    if not os.path.exists(TCMALLOC):
+        sys.exit(f"--tcmalloc: {TCMALLOC} not found (apt install libtcmalloc-minimal4)")
+    env = dict(os.environ, LD_PRELOAD=TCMALLOC)
+    os.execve(sys.executable, [sys.executable, os.path.abspath(script), *(sys.argv[1:] if argv is None else argv)], env)
 
 
 def shape_rates(repeats: int = 20) -> list[tuple[str, float]]:
@@ -424,7 +443,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--device", default="cpu", help="cuda: only the updates/s table, on the GPU")
     p.add_argument("--slices", default=None, metavar="KIB,KIB,...",
                    help="only compare CQL small's row-slice sizes (common.CPU_SLICE_BYTES, in KiB), alternated")
+    p.add_argument("--tcmalloc", action="store_true", help=f"re-exec with LD_PRELOAD={TCMALLOC}")
     args = p.parse_args(argv)
+    if args.tcmalloc:
+        reexec_with_tcmalloc(__file__, argv)
     presets = args.presets.split(",")
     pinned = pin_to_one_cpu() if args.threads == 1 and not args.no_pin else None
 
@@ -450,7 +472,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     print(f"torch {torch.__version__}, {args.threads} thread(s), {args.seconds:g} s per measurement, "
           f"Hopper-sized data (obs {OBS_DIM}, action {ACT_DIM}); {os.cpu_count()} cpus, "
-          + (f"pinned to cpu {pinned}" if pinned is not None else "not pinned") + f", {load()}")
+          + (f"pinned to cpu {pinned}" if pinned is not None else "not pinned")
+          + f", LD_PRELOAD={os.environ.get('LD_PRELOAD', '')!r}, {load()}")
     peak, peak_cpu = matmul_peaks()
     print(f"fp32 matmul peak (2048^3, best of 8): {peak / 1e9:.1f} GFLOP/s by wall time, "
           f"{peak_cpu / 1e9:.1f} per CPU-second   [{load()}]")
