@@ -922,6 +922,8 @@ def plot_intervals(rows: Sequence[Row], path: Path, *, baseline: str | None = No
             if base is not None:
                 ax.axhline(base.mean[0], color="black", ls=(0, (2, 3)), lw=0.8, label=f"{_tex(baseline)} b = 0")
         ax.set_xticks(range(len(ticklabels)), [_tex(t) for t in ticklabels])
+        if baseline is not None:  # "algorithm[overrides]\nshift" labels: slanted, or long names overlap
+            plt.setp(ax.get_xticklabels(), rotation=25, ha="right", rotation_mode="anchor", fontsize=8)
         ax.set_xlabel("reward shift b" if baseline is None else "algorithm and shift")
         ax.set_ylabel(("normalized score" if trows[0].metric == "normalized" else "return") + " (mean, 95% t CI)")
         ax.set_title(_tex(task))
