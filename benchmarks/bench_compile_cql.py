@@ -76,16 +76,13 @@ def one_backward_update(agent: Any, batch: Any) -> None:
     agent.num_updates += 1
 
 
-def tensors(state: Any, prefix: str = "") -> dict[str, Any]:
+def tensors(state: Any) -> dict[str, Any]:
+    """Every tensor of a nested state dict, by its flattened key."""
     import torch
 
-    out: dict[str, Any] = {}
-    for key, v in state.items():
-        if isinstance(v, dict):
-            out.update(tensors(v, f"{prefix}{key}."))
-        elif torch.is_tensor(v):
-            out[f"{prefix}{key}"] = v
-    return out
+    from offshift.data.minari_layout import flatten_dict
+
+    return {key: v for key, v in flatten_dict(state).items() if torch.is_tensor(v)}
 
 
 def main() -> None:
