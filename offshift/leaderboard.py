@@ -289,7 +289,10 @@ def _r(x: float | None, nd: int = 6) -> float | str:
 
 
 def _is_baseline(label: str) -> bool:
-    return label in ("0", "0 (init)")
+    """b = 0 and k = 1: ``0``, ``0 (init)``, or a K-critic set whose shifts are all zero (Ensemble
+    and Bootstrapped TD3's ``{0,0,0}``), so ``--baseline ensemble-td3`` has a row to compare with."""
+    core = label.removesuffix(" (init)")
+    return core == "0" or (core.startswith("{") and set(core.strip("{}").split(",")) == {"0"})
 
 
 def compare_group(key: RowKey, baseline: str | None = None) -> tuple[str, ...]:

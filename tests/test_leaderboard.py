@@ -346,6 +346,25 @@ def test_baseline_algorithm_compares_across_algorithms(tmp_path):
     assert {r["compared_with"] for r in table} == {"td3 b=0"}
 
 
+def test_an_all_zero_critic_set_is_a_baseline():
+    """Ensemble TD3's shifts {0,0,0} are b = 0: --baseline ensemble-td3 compares RRS with it, and
+    without --baseline it is its own algorithm's baseline; RRS's {-0.5,0,+0.5} is not one."""
+    import dataclasses
+
+    seeds = range(7)
+    def k3(algo, shifts, score):
+        return [dataclasses.replace(rec(0.0, s, score + s, algo=algo), shift=None, shifts=shifts) for s in seeds]
+
+    ens, rrs = k3("ensemble-td3", (0.0, 0.0, 0.0), 10), k3("rrs", (-0.5, 0.0, 0.5), 20)
+    rows, _ = build_rows(ens + rrs, baseline="ensemble-td3")
+    by = {r.key.algorithm: r for r in rows}
+    assert by["ensemble-td3"].key.shift == "{0,0,0}" and by["ensemble-td3"].verdict == "baseline"
+    assert by["rrs"].key.shift == "{-0.5,0,+0.5}" and by["rrs"].verdict == "better"
+    assert by["rrs"].paired.diff[0] == pytest.approx(10.0)
+    rows0, _ = build_rows(ens + rrs)
+    assert {r.key.algorithm: r.verdict for r in rows0} == {"ensemble-td3": "baseline", "rrs": "no baseline"}
+
+
 def test_baseline_without_its_rows_is_one_line():
     with pytest.raises(LeaderboardError, match="--baseline sac: no completed b = 0 run of that algorithm"):
         build_rows([rec(0.0, 0, 1.0, algo="td3")], baseline="sac")
