@@ -756,6 +756,20 @@ def verdict(grp: Sequence[Row], baseline: str | None = None) -> str:
     return " ".join(parts)
 
 
+def select_seeds(records: Sequence[RunRecord], sources: Sequence[str] | None, seeds: Sequence[int] | None
+                 ) -> tuple[list[RunRecord], list[str] | None, int]:
+    """The records of ``seeds`` (all when None) with their sources, and how many others were not read."""
+    if seeds is None:
+        return list(records), None if sources is None else list(sources), 0
+    wanted = set(seeds)
+    keep = [i for i, r in enumerate(records) if r.seed in wanted]
+    if not keep:
+        have = ", ".join(map(str, sorted({r.seed for r in records})))
+        raise LeaderboardError(f"--seeds {','.join(map(str, seeds))}: no run record of those seeds (seeds: {have})")
+    return ([records[i] for i in keep], None if sources is None else [sources[i] for i in keep],
+            len(records) - len(keep))
+
+
 def write_leaderboard(
     records: Sequence[RunRecord],
     out_dir: str | Path,
@@ -768,10 +782,14 @@ def write_leaderboard(
     baseline: str | None = None,
     metric: str = "eval",
     sources: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
 ) -> list[Row]:
-    """Write ``leaderboard.md``, ``leaderboard.csv``, ``aggregates.csv`` and PNG figures under ``out_dir``."""
+    """Write ``leaderboard.md``, ``leaderboard.csv``, ``aggregates.csv`` and PNG figures under ``out_dir``.
+
+    ``seeds``: read only the records of these seeds (the header says how many others were not read)."""
     if not records:
         raise LeaderboardError("no run records found")
+    records, sources, other_seeds = select_seeds(records, sources, seeds)
     rows, skipped = build_rows(records, reps=reps, baseline=baseline, metric=metric, sources=sources)
     if not rows:
         raise LeaderboardError(f"none of the {len(records)} run records is a completed run")
@@ -795,7 +813,8 @@ def write_leaderboard(
         "date": now_iso(),
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, python {platform.python_version()}",
         "records": (f"{len(records)} read, {len(records) - len(skipped)} completed, {len(skipped)} left out "
-                    "(failed/interrupted/running)"),
+                    "(failed/interrupted/running)"
+                    + (f"; {other_seeds} of other seeds not read (--seeds)" if other_seeds else "")),
     }
     write_text_atomic(out_dir / "leaderboard.csv", rows_csv(rows))
     write_text_atomic(out_dir / "aggregates.csv", _csv(AGG_FIELDS, (a.as_csv() for a in aggs)))

@@ -289,6 +289,25 @@ def test_cli_leaderboard_bad_reps_is_one_line(tmp_path, capsys, reps):
     assert not (tmp_path / "lb").exists()
 
 
+def test_cli_leaderboard_seeds_reads_only_those_seeds(tmp_path, capsys):
+    """--seeds 0-1: a seed-major sweep part-way into seed 2 still gives a board of seeds 0 and 1."""
+    from cli_helpers import assert_one_line_error, run_cli
+
+    folder = save_all(tmp_path / "r", sweep({0.0: [0, 1, 9], 8.0: [2, 3]}))  # seed 2 has only b = 0
+    code, out, _ = run_cli(["leaderboard", str(folder), "--out", str(tmp_path / "lb"), "--seeds", "0-1",
+                            "--reps", "100", "--no-plots"], capsys)
+    assert code == 0 and "from 4 records" in out
+    with open(tmp_path / "lb" / "leaderboard.csv") as f:
+        assert {r["shift"]: r["seed_list"] for r in csv.DictReader(f)} == {"0": "0 1", "+8": "0 1"}
+    md = (tmp_path / "lb" / "leaderboard.md").read_text()
+    assert "- **seeds**: 0 1\n" in md and "1 of other seeds not read (--seeds)" in md
+    for bad, match in (("0-x", "--seeds: '0-x' is not a seed"), ("-1", "--seeds: '-1' is not a seed"),
+                       ("3-1", "'3-1' is an empty range"), ("5,6", "--seeds 5,6: no run record of those seeds")):
+        code, _, err = run_cli(["leaderboard", str(folder), "--out", str(tmp_path / "bad"), "--seeds", bad], capsys)
+        assert_one_line_error(code, err, "leaderboard", match)
+        assert not (tmp_path / "bad").exists()
+
+
 def test_cli_leaderboard_out_is_a_file_is_one_line(tmp_path, capsys):
     from cli_helpers import assert_one_line_error, run_cli
 

@@ -92,6 +92,22 @@ def parse_shifts(text: str) -> tuple[float, ...]:
     return tuple(out)
 
 
+def parse_seeds(name: str, text: str) -> tuple[int, ...]:
+    """``"0,1,2"`` or ``"0-4"`` (or both, ``"0-2,7"``) -> sorted unique seeds >= 0; a
+    :class:`ConfigError` naming the flag and the bad item."""
+    out: set[int] = set()
+    for item in (s.strip() for s in text.split(",")):
+        lo, dash, hi = item.partition("-")
+        try:
+            a, b = int(lo), int(hi if dash else lo)
+        except ValueError:
+            raise ConfigError(f"{name}: '{item}' is not a seed (expected integers >= 0 like 0,1,2 or 0-4)") from None
+        if b < a:
+            raise ConfigError(f"{name}: '{item}' is an empty range")
+        out.update(range(a, b + 1))
+    return tuple(sorted(out))
+
+
 def algo_overrides(args: argparse.Namespace, flags: dict[str, str]) -> dict[str, Any]:
     """``--set FIELD=VALUE`` merged with the dedicated flags that set an algorithm Config field
     (``flags``: field -> flag, e.g. ``{"batch_size": "--batch-size"}``); a flag and ``--set``

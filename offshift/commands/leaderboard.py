@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "has reference scores); train = the mean raw return of its training episodes that ended in "
                         "the last 10%% of the run's environment steps (online runs; the reward-shifting authors' "
                         "discrete metric)")
+    p.add_argument("--seeds", default=None, metavar="LIST",
+                   help="read only the records of these seeds (e.g. 0-4 or 0,1,2): a board where every cell has the "
+                        "same seeds while a seed-major sweep is still landing the next one")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=run)
 
@@ -34,8 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from offshift.leaderboard import load_with_sources, write_leaderboard
+    from offshift.commands._shared import parse_seeds
+    from offshift.leaderboard import load_with_sources, select_seeds, write_leaderboard
 
+    seeds = None if args.seeds is None else parse_seeds("--seeds", args.seeds)
     records, sources = load_with_sources(args.results)
     out = Path(args.out)
     rows = write_leaderboard(
@@ -49,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
         baseline=args.baseline,
         metric=args.metric,
         sources=sources,
+        seeds=seeds,
     )
-    print(f"wrote {out / 'leaderboard.md'} and {out / 'leaderboard.csv'}: {len(rows)} rows from {len(records)} records")
+    read = len(select_seeds(records, None, seeds)[0])
+    print(f"wrote {out / 'leaderboard.md'} and {out / 'leaderboard.csv'}: {len(rows)} rows from {read} records")
     return 0

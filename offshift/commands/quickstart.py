@@ -59,16 +59,6 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def _ints(name: str, text: str) -> list[int]:
-    try:
-        values = [int(s) for s in text.split(",")]
-    except ValueError:
-        raise ConfigError(f"{name}: expected comma-separated integers, got '{text}'") from None
-    if any(v < 0 for v in values):
-        raise ConfigError(f"{name}: seeds must be >= 0, got '{text}'")
-    return values
-
-
 def quickstart_overrides(algo: str, steps: int) -> dict[str, Any]:
     """An algorithm's warm-ups (its spec's ``warmups``: CQL's behaviour-cloning
     ``policy_eval_start``) are cut to a quarter of the run.
@@ -133,7 +123,7 @@ def quickstart(
 
 
 def run(args: argparse.Namespace) -> int:
-    from offshift.commands._shared import format_table, parse_shifts, set_threads
+    from offshift.commands._shared import format_table, parse_seeds, parse_shifts, set_threads
 
     if args.threads < 1:
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")
@@ -145,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         dataset=args.dataset,
         algos=algos,
         shifts=parse_shifts(args.shifts),
-        seeds=tuple(_ints("--seeds", args.seeds)),
+        seeds=parse_seeds("--seeds", args.seeds),
         steps=args.steps,
         eval_episodes=args.eval_episodes,
         terminal_mode=args.terminal_mode,
