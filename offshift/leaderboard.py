@@ -1126,6 +1126,7 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
     fig, axes = plt.subplots(nrows, cols, figsize=(3.9 * cols, 3.1 * nrows + 0.5), squeeze=False)
     handles: dict[str, object] = {}
     for ax, (group, lines) in zip(axes.flat, sorted(by_group.items())):
+        seen = [v for runs in lines.values() for pts in runs for _, v in pts]
         order = sorted(lines, key=lambda al: (al[0] != baseline, al[0], math.inf if shift_value(al[1]) is None
                                               else shift_value(al[1]), al[1]))
         for algo, shift in order:
@@ -1147,12 +1148,23 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
         ax.set_xlabel("environment step" if online.get(group) else "update step")
         what = "training-episode return" if metric == "train" else scale_of[group]
         ax.set_ylabel(f"{what}\n(mean, 95% t CI over seeds)", fontsize=8)
+        # The axis spans the runs' own scores: with 2-3 seeds a t interval is many times wider than
+        # the data (t = 12.7 at n = 2) and would flatten every curve; beyond them it is cut off.
+        lo_y, hi_y = min(seen), max(seen)
+        pad = 0.05 * (hi_y - lo_y) or 0.05 * max(1.0, abs(hi_y))
+        ax.set_ylim(lo_y - pad, hi_y + pad)
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     # one legend for the figure: a line means the same shift (colour) in every panel
-    fig.legend(list(handles.values()), list(handles), loc="upper center", ncol=min(8, len(handles)), frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.45 / (3.1 * nrows + 0.5)))
+    # as many columns as fit the figure's width (about 0.07 in per character at 8 pt, plus the marker)
+    width = fig.get_size_inches()[0]
+    longest = max(len(str(k)) for k in handles)
+    ncol = max(1, min(8, len(handles), int(width // (0.07 * longest + 0.6))))
+    legend_rows = math.ceil(len(handles) / ncol)
+    fig.set_size_inches(width, 3.1 * nrows + 0.3 + 0.2 * legend_rows)
+    fig.legend(list(handles.values()), list(handles), loc="upper center", ncol=ncol, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - (0.1 + 0.2 * legend_rows) / (3.1 * nrows + 0.3 + 0.2 * legend_rows)))
     _save_fig(fig, path)
 
 
