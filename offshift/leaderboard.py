@@ -756,18 +756,17 @@ def verdict(grp: Sequence[Row], baseline: str | None = None) -> str:
     return " ".join(parts)
 
 
-def select_seeds(records: Sequence[RunRecord], sources: Sequence[str] | None, seeds: Sequence[int] | None
-                 ) -> tuple[list[RunRecord], list[str] | None, int]:
+def select_seeds(records: Sequence[RunRecord], sources: Sequence[str], seeds: Sequence[int] | None
+                 ) -> tuple[list[RunRecord], list[str], int]:
     """The records of ``seeds`` (all when None) with their sources, and how many others were not read."""
-    if seeds is None:
-        return list(records), None if sources is None else list(sources), 0
+    if seeds is None or not records:
+        return list(records), list(sources), 0
     wanted = set(seeds)
     keep = [i for i, r in enumerate(records) if r.seed in wanted]
     if not keep:
         have = ", ".join(map(str, sorted({r.seed for r in records})))
         raise LeaderboardError(f"--seeds {','.join(map(str, seeds))}: no run record of those seeds (seeds: {have})")
-    return ([records[i] for i in keep], None if sources is None else [sources[i] for i in keep],
-            len(records) - len(keep))
+    return [records[i] for i in keep], [sources[i] for i in keep], len(records) - len(keep)
 
 
 def write_leaderboard(
@@ -782,14 +781,13 @@ def write_leaderboard(
     baseline: str | None = None,
     metric: str = "eval",
     sources: Sequence[str] | None = None,
-    seeds: Sequence[int] | None = None,
+    other_seeds: int = 0,
 ) -> list[Row]:
     """Write ``leaderboard.md``, ``leaderboard.csv``, ``aggregates.csv`` and PNG figures under ``out_dir``.
 
-    ``seeds``: read only the records of these seeds (the header says how many others were not read)."""
+    ``other_seeds``: how many records :func:`select_seeds` left out (the header says so)."""
     if not records:
         raise LeaderboardError("no run records found")
-    records, sources, other_seeds = select_seeds(records, sources, seeds)
     rows, skipped = build_rows(records, reps=reps, baseline=baseline, metric=metric, sources=sources)
     if not rows:
         raise LeaderboardError(f"none of the {len(records)} run records is a completed run")

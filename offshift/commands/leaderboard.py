@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from offshift.leaderboard import load_with_sources, select_seeds, write_leaderboard
 
     seeds = None if args.seeds is None else parse_seeds("--seeds", args.seeds)
-    records, sources = load_with_sources(args.results)
+    records, sources, other_seeds = select_seeds(*load_with_sources(args.results), seeds)
     out = Path(args.out)
     rows = write_leaderboard(
         records,
@@ -54,8 +54,7 @@ def run(args: argparse.Namespace) -> int:
         baseline=args.baseline,
         metric=args.metric,
         sources=sources,
-        seeds=seeds,
+        other_seeds=other_seeds,
     )
-    read = len(select_seeds(records, None, seeds)[0])
-    print(f"wrote {out / 'leaderboard.md'} and {out / 'leaderboard.csv'}: {len(rows)} rows from {read} records")
+    print(f"wrote {out / 'leaderboard.md'} and {out / 'leaderboard.csv'}: {len(rows)} rows from {len(records)} records")
     return 0
