@@ -291,8 +291,7 @@ def _r(x: float | None, nd: int = 6) -> float | str:
 def _is_baseline(label: str) -> bool:
     """b = 0 and k = 1: ``0``, ``0 (init)``, or a K-critic set whose shifts are all zero (Ensemble
     and Bootstrapped TD3's ``{0,0,0}``), so ``--baseline ensemble-td3`` has a row to compare with."""
-    core = label.removesuffix(" (init)")
-    return core == "0" or (core.startswith("{") and set(core.strip("{}").split(",")) == {"0"})
+    return not label.startswith("k") and shift_value(label) == 0
 
 
 def compare_group(key: RowKey, baseline: str | None = None) -> tuple[str, ...]:
@@ -1121,7 +1120,7 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
     n = len(by_group)
     cols = min(4, n)
     nrows = math.ceil(n / cols)
-    fig, axes = plt.subplots(nrows, cols, figsize=(3.9 * cols, 3.1 * nrows + 0.5), squeeze=False)
+    fig, axes = plt.subplots(nrows, cols, figsize=(3.9 * cols, 3.1 * nrows), squeeze=False)  # height: below
     handles: dict[str, object] = {}
     for ax, (group, lines) in zip(axes.flat, sorted(by_group.items())):
         seen = [v for runs in lines.values() for pts in runs for _, v in pts]
@@ -1159,10 +1158,11 @@ def plot_curves(records: Sequence[RunRecord], path: Path, baseline: str | None =
     width = fig.get_size_inches()[0]
     longest = max(len(str(k)) for k in handles)
     ncol = max(1, min(8, len(handles), int(width // (0.07 * longest + 0.6))))
-    legend_rows = math.ceil(len(handles) / ncol)
-    fig.set_size_inches(width, 3.1 * nrows + 0.3 + 0.2 * legend_rows)
+    legend_in = 0.1 + 0.2 * math.ceil(len(handles) / ncol)  # the legend's rows, in inches
+    height = 3.1 * nrows + 0.2 + legend_in
+    fig.set_size_inches(width, height)
     fig.legend(list(handles.values()), list(handles), loc="upper center", ncol=ncol, frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 1 - (0.1 + 0.2 * legend_rows) / (3.1 * nrows + 0.3 + 0.2 * legend_rows)))
+    fig.tight_layout(rect=(0, 0, 1, 1 - legend_in / height))
     _save_fig(fig, path)
 
 
