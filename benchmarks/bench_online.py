@@ -7,7 +7,7 @@ Measured, in one process so the ratios compare like with like:
 
 * updates/s -- ``agent.update(buffer.sample(batch))`` on a buffer pre-filled with real
   transitions, at the authors' network sizes and batch sizes (TD3 256-256 / batch 256;
-  DQN 64-64 / batch 64; RND 4x512). TD3 and RRS alternate in rounds so that machine noise
+  DQN in-64-out / batch 64; RND 3x512). TD3 and RRS alternate in rounds so that machine noise
   hits both alike; the RRS/TD3 cost ratio is the ratio of their median time per update.
 * env-steps/s -- ``collector.collect`` with the agent acting (exploration noise or
   epsilon-greedy, buffer insert included; warm-up excluded), without updates.
