@@ -276,7 +276,7 @@ class Row:
             "pairs": "" if pr is None else pr.n,
             "diff": "" if pr is None else _r(pr.diff[0]), "diff_lo": "" if pr is None else _r(pr.diff[1]),
             "diff_hi": "" if pr is None else _r(pr.diff[2]),
-            "p_value": "" if pr is None or pr.n == 0 else _r(pr.p, 6), "p_holm": _r(self.p_holm, 6),
+            "p_value": "" if pr is None or pr.n == 0 else _p(pr.p, 6), "p_holm": _p(self.p_holm, 6),
             "verdict": self.verdict, "p_improve": _r(self.p_improve, 4),
             "raw_return_mean": _r(float(self.raw_returns.mean())), "steps": self.steps,
         }
@@ -286,6 +286,13 @@ def _r(x: float | None, nd: int = 6) -> float | str:
     if x is None or not math.isfinite(x):
         return ""
     return round(float(x), nd)
+
+
+def _p(x: float | None, nd: int = 4) -> float | str:
+    """A p-value for a CSV: ``nd`` decimals, but one below ``10^-nd`` keeps 2 significant figures (never 0.0)."""
+    if x is None or not math.isfinite(x):
+        return ""
+    return round(float(x), nd) if x >= 10.0 ** -nd else float(f"{float(x):.2g}")
 
 
 def _is_baseline(label: str) -> bool:
@@ -471,8 +478,8 @@ class Aggregate:
             "p_improve": "" if p is None else _r(p[0], 4), "p_improve_lo": "" if p is None else _r(p[1], 4),
             "p_improve_hi": "" if p is None else _r(p[2], 4),
             "diff": "" if self.diff is None else _r(self.diff), "pairs": self.pairs,
-            "p_value": "" if self.p is None else _r(self.p, 4),
-            "p_holm": "" if self.p_holm is None else _r(self.p_holm, 4),
+            "p_value": _p(self.p),
+            "p_holm": _p(self.p_holm),
             "verdict": self.verdict,
         }
 

@@ -1,5 +1,6 @@
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -526,3 +527,14 @@ def test_sign_flip_refuses_non_finite_differences():
     for bad in ([1.0, float("nan"), 2.0], [1.0, float("inf")]):
         with pytest.raises(ValueError, match="finite"):
             stats.sign_flip_pvalues(np.array(bad))
+
+
+def test_a_tiny_p_value_is_never_written_as_zero() -> None:
+    # A Monte-Carlo sign-flip p (more than 16 pairs) is at least 1/50,001 = 2e-5: rounded to 4
+    # decimals it read "0.0" in aggregates.csv. Small ones keep 2 significant figures.
+    from offshift.leaderboard import _p
+
+    assert _p(1.99996e-05) == 2e-05
+    assert _p(7.6e-07, 6) == 7.6e-07 and _p(2 / 2**16, 6) == 3.1e-05
+    assert _p(0.004321) == 0.0043 and _p(0.0625, 6) == 0.0625 and _p(0.28764) == 0.2876
+    assert _p(None) == "" and _p(math.nan) == ""
