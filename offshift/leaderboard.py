@@ -290,9 +290,9 @@ def _r(x: float | None, nd: int = 6) -> float | str:
 
 def _p(x: float | None, nd: int = 4) -> float | str:
     """A p-value for a CSV: ``nd`` decimals, but one below ``10^-nd`` keeps 2 significant figures (never 0.0)."""
-    if x is None or not math.isfinite(x):
-        return ""
-    return round(float(x), nd) if x >= 10.0 ** -nd else float(f"{float(x):.2g}")
+    if x is not None and 0 < x < 10.0 ** -nd:
+        return float(f"{float(x):.2g}")
+    return _r(x, nd)
 
 
 def _is_baseline(label: str) -> bool:
