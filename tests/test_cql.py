@@ -194,8 +194,12 @@ def test_tanh_gaussian_density_matches_torch_distributions():
     torch.testing.assert_close(C.tanh_gaussian_log_prob(mean, log_std, a, 2.0), logp, rtol=1e-4, atol=1e-4)
 
 
-def test_regulariser_matches_a_plain_per_critic_loop():
-    """critic_terms (one forward over all 1+3K actions, both critics, all members) == rlkit's loop."""
+@pytest.mark.parametrize("slice_bytes", [1 << 30, 1])
+def test_regulariser_and_its_gradient_match_a_plain_per_critic_loop(monkeypatch, slice_bytes):
+    """critic_terms (one forward over all 1+3K actions, both critics, all members, its gradient
+    written out per slice of the states) == rlkit's loop, in value and in autograd's gradient of
+    sum_i td_i + w_m * gap_i; in one slice and in one state per slice."""
+    monkeypatch.setattr(C, "CPU_SLICE_BYTES", slice_bytes)
     M, B, K = 2, 5, 3
     agent = cql.make(tiny_config(cql, num_random=K), SPACES, members=M, seed=0)
     g = torch.Generator().manual_seed(1)
@@ -204,8 +208,10 @@ def test_regulariser_matches_a_plain_per_critic_loop():
     rand = torch.rand(B, K, 2, generator=g) * 2 - 1
     curr, nxt = torch.rand(M, B, K, 2, generator=g) * 2 - 1, torch.rand(M, B, K, 2, generator=g) * 2 - 1
     curr_lp, next_lp = torch.randn(M, B, K, generator=g), torch.randn(M, B, K, generator=g)
-    td, gap, q_data = cql.critic_terms(agent.critic, obs, act, target, rand, agent.random_log_density, curr, curr_lp,
-                                       nxt, next_lp, temperature=0.7)
+    weight = torch.tensor([5.0, 0.3])  # a different gap weight per member (w * alpha')
+    td, gap, q_data, grads = cql.critic_terms(agent.critic, obs, act, target, rand, agent.random_log_density, curr,
+                                              curr_lp, nxt, next_lp, temperature=0.7, gap_weight=weight)
+    loss = torch.zeros(())
     for i in range(2):
         for m in range(M):
             member = slice(i * M + m, i * M + m + 1)
@@ -217,9 +223,17 @@ def test_regulariser_matches_a_plain_per_critic_loop():
             q_pred = q(act[:, None])[:, 0]
             cat = torch.cat([q(rand) - agent.random_log_density, q(nxt[m]) - next_lp[m], q(curr[m]) - curr_lp[m]], 1)
             ref_gap = 0.7 * torch.logsumexp(cat / 0.7, 1).mean() - q_pred.mean()
-            torch.testing.assert_close(gap[i, m], ref_gap, rtol=1e-5, atol=1e-5)
-            torch.testing.assert_close(td[i, m], ((q_pred - target[m]) ** 2).mean(), rtol=1e-5, atol=1e-5)
-            torch.testing.assert_close(q_data[i, m], q_pred, rtol=1e-5, atol=1e-5)
+            ref_td = ((q_pred - target[m]) ** 2).mean()
+            torch.testing.assert_close(gap[i, m], ref_gap.detach(), rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(td[i, m], ref_td.detach(), rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(q_data[i, m], q_pred.detach(), rtol=1e-5, atol=1e-5)
+            loss = loss + ref_td + weight[m] * ref_gap
+    params = list(agent.critic.parameters())
+    expected = torch.autograd.grad(loss, params)
+    assert len(grads) == len(params)
+    for p, mine, ref in zip(params, grads, expected):
+        assert mine.shape == p.shape
+        torch.testing.assert_close(mine, ref, rtol=1e-5, atol=1e-6)
 
 
 def test_one_update_changes_every_parameter_and_metrics_are_finite():

@@ -219,12 +219,13 @@ def twin_q(critic: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, **kw
 
 # On CPU a [2M, rows, hidden] activation far larger than the caches makes every elementwise
 # pass (ReLU, its backward, bias copies) memory-bound; evaluating the rows in slices of about
-# this many bytes per activation is measurably faster (the results are the same rows). 512 KiB
-# keeps one update's live activations of a slice within this machine's 2 MiB L2 per core:
-# CQL small, updates per CPU-second, alternated in one pinned process (load ~2.9):
-# 8 MiB 44-46 / 2 MiB 48 / 1 MiB 50 / 512 KiB 53-57 / 256 KiB 50 / 128 KiB 46 at M = 1,
-# 8.7 / 9.8 / 10.1 / 9.7-10.0 / 9.1 / 8.5 at M = 6 (`benchmarks/bench_offline.py --slices 8192,2048,512`).
-CPU_SLICE_BYTES = 512 << 10
+# this many bytes per activation is measurably faster (the results are the same rows). With
+# the critic's backward run slice by slice right after its forward (cql.critic_terms), CQL
+# small, updates per CPU-second, alternated in one process (load ~3, 2026-12-17):
+# 256 KiB 59.0 / 512 KiB 61.8 / 1 MiB 62.0 / 2 MiB 56.9 at M = 1, 10.1 / 11.2 / 11.6 / 11.6 at
+# M = 6, 5.1 / 5.5 / 5.8 / 5.9 at M = 12 (`benchmarks/bench_offline.py --slices 256,512,1024,2048
+# --members 12`). (Before, with autograd's backward after every slice's forward, 512 KiB was best.)
+CPU_SLICE_BYTES = 1 << 20
 
 
 def num_slices(rows: int, bytes_per_row: int, device: torch.device) -> int:

@@ -58,8 +58,10 @@ the update's starting parameters.)
 Speed without changing the algorithm: the policy is run once per state and its K samples
 are drawn from that one Gaussian (rlkit repeats the state K times through the network);
 both critics of every member score all ``1 + 3*num_random`` actions per state in one
-batched forward (on CPU cut into a few cache-sized slices of the states); the policy's
-dQ/da is taken through detached critic weights.
+batched forward (on CPU cut into a few cache-sized slices of the states), and the critic
+loss's gradient is written out and back-propagated slice by slice while the slice is in
+cache (``critic_terms``; checked against autograd in the tests); the policy's dQ/da is taken
+through detached critic weights.
 
 Shift invariance (the ``--shift-via init`` test): in absorbing terminal mode ``Q -> Q + c``
 changes neither the TD errors, nor the logsumexp gap ``logsumexp(Q + c) - (Q + c)``, nor
@@ -130,7 +132,8 @@ class Config:
     deterministic_backup: bool = True
     """No entropy term in the TD target (A-launch:163, 174: --deterministic_backup default "True")."""
     compile: bool = False
-    """Run the loss helpers through torch.compile (same results as eager to float tolerance)."""
+    """Run the policy's loss helpers through torch.compile (same results as eager to float
+    tolerance); the critic's terms, whose gradient critic_terms writes out, stay eager."""
 
     def __post_init__(self) -> None:
         C.check_hidden("actor_hidden", self.actor_hidden)
@@ -240,12 +243,22 @@ def next_policy_terms(
 def critic_terms(
     critic: VectorizedMLP, obs: torch.Tensor, data_actions: torch.Tensor, target: torch.Tensor,
     random_actions: torch.Tensor, random_log_density: float, curr_actions: torch.Tensor, curr_log_pi: torch.Tensor,
-    next_actions: torch.Tensor, next_log_pi: torch.Tensor, *, temperature: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(td [2,M], gap [2,M], q_data [2,M,B])``, every critic at every action in one forward.
+    next_actions: torch.Tensor, next_log_pi: torch.Tensor, *, temperature: float, gap_weight: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """``(td [2,M], gap [2,M], q_data [2,M,B], grads)``: every critic at every action, and the
+    gradient of the critic loss ``sum_i td_i + gap_weight * gap_i`` (summed over members) with
+    respect to ``critic``'s parameters, in ``critic.parameters()`` order.
 
     Rows per state: the dataset action, ``K`` uniform, ``K`` from pi(.|s), ``K`` from pi(.|s').
     ``gap = T*logsumexp((Q - log density)/T) - Q(s, a_data)``, batch-averaged (CQL(H), min_q_version 3).
+    ``gap_weight [M]``: ``w`` (w*alpha' with the Lagrange version, alpha' held fixed).
+
+    The gradient is written out instead of left to autograd: the loss is a sum over states,
+    and a state's term needs only that state's 1+3K rows, so each cache-sized slice of the
+    states (C.num_slices) runs its forward, its loss gradient and its backward while its
+    activations are still in cache, and no activation outlives its slice.
+    ``tests/test_cql.py`` checks the values and the gradient against autograd on a plain
+    per-critic loop, and the reference update (tests/test_reference_cql.py) checks the parameters.
     """
     m, b, k, _ = curr_actions.shape
     acts = torch.cat(
@@ -257,32 +270,56 @@ def critic_terms(
         ],
         dim=2,
     )  # [M, B, 1+3K, A]
-    rows = acts.shape[2]
-    obs_rows = obs[:, None, :].expand(b, rows, obs.shape[-1])  # [B, 1+3K, O]
-    # One batched forward for every critic, member and action; on CPU over a few slices of
-    # the states so that each activation stays cache-sized (see C.num_slices).
-    width = max(layer.out_features for layer in critic.layers)
-    n = C.num_slices(b, 2 * m * rows * width * obs.element_size(), obs.device)
-    q = torch.cat(
-        [
-            C.twin_q(critic, o.reshape(1, -1, o.shape[-1]), a.reshape(m, -1, a.shape[-1])).view(2, m, -1, rows)
-            for o, a in zip(obs_rows.chunk(n, 0), acts.chunk(n, 1))
-        ],
-        dim=2,
-    )  # [2, M, B, 1+3K]
-    q_data = q[..., 0]  # [2, M, B]
     log_density = torch.cat(
         [
-            torch.full((m, b, k), random_log_density, dtype=q.dtype, device=q.device),
+            torch.full((m, b, k), random_log_density, dtype=obs.dtype, device=obs.device),
             curr_log_pi,
             next_log_pi,
         ],
         dim=2,
     )  # [M, B, 3K]
-    lse = temperature * torch.logsumexp((q[..., 1:] - log_density[None]) / temperature, dim=-1)  # [2, M, B]
-    gap = (lse - q_data).mean(-1)  # [2, M]
-    td = (q_data - target[None]).pow(2).mean(-1)  # [2, M]
-    return td, gap, q_data
+    rows = acts.shape[2]
+    obs_rows = obs[:, None, :].expand(b, rows, obs.shape[-1])  # [B, 1+3K, O]
+    layers = list(critic.layers)
+    weights = [layer.weight.detach() for layer in layers]
+    biases = [layer.bias.detach() for layer in layers]
+    grad_w = [torch.zeros_like(w) for w in weights]
+    grad_b = [torch.zeros_like(x) for x in biases]
+    q_data, lse_all = [], []
+    coef = (gap_weight / b)[None, :, None]  # [1, M, 1]: d(gap_weight * gap)/d(T*lse) per state
+    width = max(layer.out_features for layer in layers)
+    n = C.num_slices(b, 2 * m * rows * width * obs.element_size(), obs.device)
+    with torch.no_grad():
+        for o, a, ld, y in zip(obs_rows.chunk(n, 0), acts.chunk(n, 1), log_density.chunk(n, 1), target.chunk(n, 1)):
+            s = o.shape[0]
+            h = C.twin_input(o.reshape(1, s * rows, -1), a.reshape(m, s * rows, -1))  # [2M, s*rows, O+A]
+            inputs = []
+            for i, (w, bias) in enumerate(zip(weights, biases)):
+                inputs.append(h)
+                h = torch.baddbmm(bias, h, w)
+                if i < len(layers) - 1:
+                    h = h.relu_()
+            q = h.view(2, m, s, rows)
+            qd = q[..., 0]  # [2, M, s]
+            z = (q[..., 1:] - ld[None]) / temperature  # [2, M, s, 3K]
+            lse = temperature * torch.logsumexp(z, dim=-1)  # [2, M, s]
+            q_data.append(qd)
+            lse_all.append(lse)
+            # dL/dQ: 2*(Q_data - y)/B - gap_weight/B at the data row, gap_weight*softmax/B at the sampled rows
+            grad_data = (qd - y[None]).mul_(2.0 / b).sub_(coef)
+            grad_q = torch.cat([grad_data[..., None], torch.softmax(z, dim=-1).mul_(coef[..., None])], dim=-1)
+            g = grad_q.view(2 * m, s * rows, 1)
+            for i in reversed(range(len(layers))):
+                x = inputs[i]
+                grad_w[i].baddbmm_(x.mT, g)
+                grad_b[i].add_(g.sum(1, keepdim=True))
+                if i > 0:  # through the ReLU: x is its output, positive where it passed
+                    g = torch.ops.aten.threshold_backward(torch.bmm(g, weights[i].mT), x, 0)
+        q_all = torch.cat(q_data, dim=2)  # [2, M, B]
+        gap = (torch.cat(lse_all, dim=2) - q_all).mean(-1)  # [2, M]
+        td = (q_all - target[None]).pow(2).mean(-1)  # [2, M]
+    grads = [t for pair in zip(grad_w, grad_b) for t in pair]
+    return td, gap, q_all, grads
 
 
 # -- the agent ----------------------------------------------------------------------------
@@ -325,7 +362,6 @@ class CQL:
 
         self._policy_terms = C.maybe_compile(policy_terms, cfg.compile)
         self._next_policy_terms = C.maybe_compile(next_policy_terms, cfg.compile)
-        self._critic_terms = C.maybe_compile(critic_terms, cfg.compile)
 
     # -- training -----------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
@@ -364,13 +400,17 @@ class CQL:
             if not cfg.deterministic_backup:
                 target_q = target_q - alpha[:, None] * next_log_pi
             target = rewards + not_done * cfg.gamma * target_q  # [M, B]
-        td, gap, q_data = self._critic_terms(
+        gap_weight = torch.full((m,), cfg.min_q_weight, device=self.device, dtype=self.dtype)
+        if cfg.with_lagrange:
+            alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)  # [M]
+            gap_weight = gap_weight * alpha_prime.detach()  # the pre-step alpha', as in rlkit
+        td, gap, q_data, critic_grads = critic_terms(
             self.critic, obs, actions, target, random_actions, self.random_log_density,
             curr_actions, curr_log_pi, next_actions, next_sample_log_pi, temperature=cfg.temperature,
+            gap_weight=gap_weight,
         )
         cql = cfg.min_q_weight * gap  # [2, M]
         if cfg.with_lagrange:
-            alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)  # [M]
             alpha_prime_loss = -0.5 * (alpha_prime * (cql.detach() - cfg.lagrange_thresh).sum(0))  # [M]
             self.alpha_prime_optimizer.zero_grad(set_to_none=True)
             alpha_prime_loss.sum().backward()
@@ -383,7 +423,8 @@ class CQL:
         self.actor_optimizer.step()
 
         self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.sum().backward()
+        for param, grad in zip(self.critic.parameters(), critic_grads, strict=True):
+            param.grad = grad  # the gradient of critic_loss.sum(), from critic_terms
         self.critic_optimizer.step()
 
         # 4. targets
