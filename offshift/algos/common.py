@@ -224,7 +224,8 @@ def twin_q(critic: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, **kw
 # small, updates per CPU-second, alternated in one process (load ~3, 2026-12-17):
 # 256 KiB 59.0 / 512 KiB 61.8 / 1 MiB 62.0 / 2 MiB 56.9 at M = 1, 10.1 / 11.2 / 11.6 / 11.6 at
 # M = 6, 5.1 / 5.5 / 5.8 / 5.9 at M = 12 (`benchmarks/bench_offline.py --slices 256,512,1024,2048
-# --members 12`). (Before, with autograd's backward after every slice's forward, 512 KiB was best.)
+# --members 12`, which times M = 1 and 12, and again with `--members 6`). (Before, with
+# autograd's backward after every slice's forward, 512 KiB was best.)
 CPU_SLICE_BYTES = 1 << 20
 
 

@@ -281,6 +281,7 @@ def critic_terms(
     rows = acts.shape[2]
     obs_rows = obs[:, None, :].expand(b, rows, obs.shape[-1])  # [B, 1+3K, O]
     layers = list(critic.layers)
+    assert isinstance(critic.activation, torch.nn.ReLU), "critic_terms back-propagates through ReLUs only"
     weights = [layer.weight.detach() for layer in layers]
     biases = [layer.bias.detach() for layer in layers]
     grad_w = [torch.zeros_like(w) for w in weights]
