@@ -427,6 +427,9 @@ def machine_info(device: str = "cpu") -> dict[str, Any]:
         "processor": platform.processor() or None,
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
+        # the SIMD kernels torch dispatches to (DEFAULT, AVX2, AVX512, ...): float32 results, and
+        # with them whole training runs, are reproducible only between hosts of the same kind
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
     }
     if str(device).startswith("cuda") and torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(torch.device(device))
