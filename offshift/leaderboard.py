@@ -52,7 +52,7 @@ import numpy as np
 from offshift import stats
 from offshift.atomic import atomic_path, check_writable, write_text_atomic
 from offshift.errors import OffshiftError
-from offshift.records import EvalPoint, RunRecord, code_version, now_iso, record_files
+from offshift.records import EvalPoint, RunRecord, code_version, load_records, now_iso, record_files
 
 METRICS = ("eval", "train")
 TRAIN_WINDOW = 0.10
@@ -1299,10 +1299,33 @@ def check(records: Sequence[RunRecord], ref_dir: str | Path, *, exact: bool = Fa
     for key in ref:
         if key not in seen:
             results.append(CheckResult(key, "missing", None, None, None))
+    if exact and any(r.status == "differs" for r in results):
+        hint = _kind_hint(ref_dir, records)
+        results = [dataclasses.replace(r, detail=r.detail + hint) if r.status == "differs" else r for r in results]
     if not any(r.status not in ("new", "missing") for r in results):
         problems.append(f"none of the {len(rows)} rows of RESULTS matches one of the {len(ref)} reference rows "
                         "(task, algorithm, preset, terminal mode and shift must all agree)")
     return CheckReport(results, problems, metric)
+
+
+def _kind_hint(ref_dir: str | Path, records: Sequence[RunRecord]) -> str:
+    """Where the runs and the reference ran under different SIMD dispatch levels (the records'
+    ``machine.cpu_capability``), say so: float32 kernels round differently under each, and
+    training amplifies the difference, so exact agreement needs a host of the reference's kind."""
+    def kinds(recs: Iterable[RunRecord]) -> list[str]:
+        return sorted({str(r.machine.get("cpu_capability") or "unrecorded") for r in recs})
+
+    path = Path(ref_dir)
+    ref_results = (path if path.is_dir() else path.parent) / "results"
+    try:
+        ref_kinds = kinds(load_records([ref_results])) if ref_results.is_dir() else ["unrecorded"]
+    except OffshiftError:
+        ref_kinds = ["unrecorded"]
+    mine = kinds(records)
+    if ref_kinds == mine and "unrecorded" not in mine:
+        return ""
+    return (f"; kernels of the runs {'/'.join(mine)}, of the reference {'/'.join(ref_kinds)}: float32 runs agree "
+            "exactly only between hosts of one kind (torch.backends.cpu.get_cpu_capability())")
 
 
 def load_with_sources(paths: Sequence[str | Path]) -> tuple[list[RunRecord], list[str]]:

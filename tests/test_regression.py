@@ -21,13 +21,30 @@ from offshift.sweep import sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PINNED = ROOT / "leaderboards" / "pinned-pendulum-tiny"
+# One reference per kind of host: float32 kernels round differently under each SIMD dispatch
+# level (torch.backends.cpu.get_cpu_capability()), and training amplifies the difference (on an
+# AVX2 host the AVX-512 reference's seeds come out 1e-8 to 2.4 % apart). Each reference's records
+# name the level they ran under in machine.cpu_capability; PINNED's records predate that field
+# and were made on an AVX-512 host (the matmul peak of that machine, 154-166 GFLOP/s on one
+# thread, is twice what AVX2 reaches).
+REFERENCES = {"AVX512": PINNED, "AVX2": ROOT / "leaderboards" / "pinned-pendulum-tiny-avx2"}
+
+
+def test_each_kind_specific_reference_was_made_on_its_kind():
+    for kind, ref in REFERENCES.items():
+        records = load_records([ref / "results"])
+        assert len(records) == 6
+        assert {r.machine.get("cpu_capability", "AVX512") for r in records} == {kind}, ref
 
 
 def test_pinned_sweep_reproduces_the_committed_leaderboard_exactly(tmp_path, capsys):
+    kind = torch.backends.cpu.get_cpu_capability()
+    if kind not in REFERENCES:
+        pytest.skip(f"no pinned reference for a {kind} host (references: {sorted(REFERENCES)})")
     out = sweep(PINNED / "spec.toml", tmp_path / "res", progress=False)
     assert out["completed"] == 3 and out["failed"] == 0
     capsys.readouterr()
-    assert main(["check", str(tmp_path / "res"), "--against", str(PINNED), "--exact", "--two-sided"]) == 0
+    assert main(["check", str(tmp_path / "res"), "--against", str(REFERENCES[kind]), "--exact", "--two-sided"]) == 0
     summary = capsys.readouterr().out.strip().splitlines()[-1]
     assert summary.startswith("2 ok, 0 regressed, 0 improved, 0 differs, 0 missing, 0 new"), summary
 
@@ -61,3 +78,23 @@ def test_a_policy_that_is_not_the_pinned_one_fails(tmp_path, capsys, policy):
         # calls it "improved", which is why the pinned check is exact
         assert np.mean(means) == pytest.approx(-1142, abs=5)
         assert main(["check", str(folder), "--against", str(PINNED)]) == 0
+
+
+@pytest.mark.parametrize("kind", ["AVX2", "DEFAULT"])
+def test_an_exact_mismatch_names_the_kinds_of_host_when_they_differ(tmp_path, capsys, kind):
+    """A seed that differs is reported with the two SIMD dispatch levels when they are not the same."""
+    ref = REFERENCES["AVX2"]
+    folder = tmp_path / "res"
+    folder.mkdir()
+    for i, rec in enumerate(load_records([ref / "results"])):
+        d = 1e-3 if rec.seed == 0 else 0.0
+        point = dataclasses.replace(rec.final, mean_return=rec.final.mean_return + d,
+                                    returns=tuple(x + d for x in rec.final.returns))
+        dataclasses.replace(rec, final=point, curve=(point,), best=point,
+                            machine={**rec.machine, "cpu_capability": kind}).save(folder / f"{i}.json")
+    capsys.readouterr()
+    assert main(["check", str(folder), "--against", str(ref), "--exact"]) == 1
+    err = capsys.readouterr().err
+    assert "DIFFERS" in err and "seed 0:" in err
+    named = f"kernels of the runs {kind}, of the reference AVX2" in err
+    assert named == (kind != "AVX2"), err
