@@ -111,12 +111,13 @@ def main() -> None:
     print(f"RRS K=7 / TD3 update cost: {r7:.2f}x")
     for label in ("Ensemble", "Bootstrap"):
         print(f"{label} (K=3) / TD3 update cost: {per_update[label] / per_update['TD3']:.2f}x")
-    ev, raw, made, mean_len = eval_vs_raw(setups["TD3"], args.eval_episodes)
+    first, kept, raw, made, mean_len = eval_vs_raw(setups["TD3"], args.eval_episodes)
     print(f"evaluation (Hopper-v5, TD3's greedy policy, {args.eval_episodes} episodes side by side, "
-          f"mean length {mean_len:.0f} steps): {ev:.0f} env-steps/s, env construction included, against "
-          f"{raw:.0f} raw env.step/s (random actions, no policy, envs made beforehand): {ev / raw:.0%} of the "
-          f"raw rate (goal >= 70%); against {made:.0f}/s for the same envs made and stepped by hand: "
-          f"{ev / made:.0%}   [load {_load()}]")
+          f"mean length {mean_len:.0f} steps), against {raw:.0f} raw env.step/s (random actions, no policy, "
+          f"envs made beforehand): later evaluations (envs kept by the Trainer's pool) {kept:.0f} env-steps/s, "
+          f"{kept / raw:.0%} of the raw rate (goal >= 70%); a first evaluation (makes its envs) {first:.0f}/s, "
+          f"{first / raw:.0%}, against {made:.0f}/s for the same envs made and stepped by hand: "
+          f"{first / made:.0%}   [load {_load()}]")
 
 
 def _load() -> str:
@@ -125,50 +126,61 @@ def _load() -> str:
     return "/".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def eval_vs_raw(s, episodes: int, rounds: int = 3) -> tuple[float, float, float, float]:
+def eval_vs_raw(s, episodes: int, rounds: int = 3) -> tuple[float, float, float, float, float]:
     """The shared evaluator's env-steps/s against the raw step rate of the same envs.
 
-    Returns ``(evaluator, raw, raw_with_construction, mean_episode_length)``, best of ``rounds``
-    alternations. Raw: ``episodes`` plain Hopper-v5 envs stepped in turn with pre-drawn random
-    actions (reset when an episode ends): ``env.step`` alone, no policy, no batching, no
-    bookkeeping; ``raw_with_construction`` also pays for making those envs, as the evaluator
-    does on every call. With short episodes (an untrained policy falls in tens of steps)
-    construction dominates both; the evaluator's own overhead is ``raw_with_construction``."""
+    Returns ``(first, kept, raw, raw_with_construction, mean_episode_length)``, best of ``rounds``
+    alternations. ``first``: an evaluation that makes its envs (a run's first); ``kept``: one on
+    the envs an :class:`~offshift.evaluate.EnvPool` kept from the call before (every later
+    evaluation of a Trainer). Raw: ``episodes`` plain Hopper-v5 envs made beforehand, stepped in
+    turn with pre-drawn random actions (reset when an episode ends): ``env.step`` alone, no
+    policy, no batching, no bookkeeping; ``raw_with_construction`` also pays for making those
+    envs. With short episodes (an untrained policy falls in tens of steps) construction
+    dominates both."""
     import gymnasium as gym
     import numpy as np
 
-    from offshift.evaluate import evaluate
+    from offshift.evaluate import EnvPool, evaluate
 
     env_id = "Hopper-v5"
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(256, 3)).astype(np.float32)
-    best_eval = best_raw = best_made = 0.0
+    best_first = best_kept = best_raw = best_made = 0.0
     mean_len = 0.0
-    for _ in range(rounds):
-        t = time.perf_counter()
-        res = evaluate(s.agent.act, env_id, episodes=episodes, seed=0)
-        best_eval = max(best_eval, res.env_steps / (time.perf_counter() - t))
-        mean_len = res.env_steps / episodes
-        n = max(2560, res.env_steps)
-        t_make = time.perf_counter()
-        envs = [gym.make(env_id) for _ in range(episodes)]
-        try:
-            for i, e in enumerate(envs):
-                e.reset(seed=i)
+    pool = EnvPool()
+    try:
+        for _ in range(rounds):
             t = time.perf_counter()
-            for k in range(n):
-                e = envs[k % episodes]
-                _, _, term, trunc, _ = e.step(actions[k % len(actions)])
-                if term or trunc:
-                    e.reset()
-            t_end = time.perf_counter()
-        finally:
-            for e in envs:
-                e.close()
-        best_raw = max(best_raw, n / (t_end - t))
-        # the same construction, spread over the evaluator's own number of steps
-        best_made = max(best_made, res.env_steps / ((t - t_make) + res.env_steps * (t_end - t) / n))
-    return best_eval, best_raw, best_made, mean_len
+            res = evaluate(s.agent.act, env_id, episodes=episodes, seed=0)
+            best_first = max(best_first, res.env_steps / (time.perf_counter() - t))
+            evaluate(s.agent.act, env_id, episodes=episodes, seed=0, pool=pool)  # makes (or keeps) the pool's envs
+            t = time.perf_counter()
+            kept = evaluate(s.agent.act, env_id, episodes=episodes, seed=0, pool=pool)
+            best_kept = max(best_kept, kept.env_steps / (time.perf_counter() - t))
+            assert kept.returns == res.returns  # the same episodes on kept envs
+            mean_len = res.env_steps / episodes
+            n = max(2560, res.env_steps)
+            t_make = time.perf_counter()
+            envs = [gym.make(env_id) for _ in range(episodes)]
+            try:
+                for i, e in enumerate(envs):
+                    e.reset(seed=i)
+                t = time.perf_counter()
+                for k in range(n):
+                    e = envs[k % episodes]
+                    _, _, term, trunc, _ = e.step(actions[k % len(actions)])
+                    if term or trunc:
+                        e.reset()
+                t_end = time.perf_counter()
+            finally:
+                for e in envs:
+                    e.close()
+            best_raw = max(best_raw, n / (t_end - t))
+            # the same construction, spread over the evaluator's own number of steps
+            best_made = max(best_made, res.env_steps / ((t - t_make) + res.env_steps * (t_end - t) / n))
+    finally:
+        pool.close()
+    return best_first, best_kept, best_raw, best_made, mean_len
 
 
 if __name__ == "__main__":

@@ -149,6 +149,46 @@ def env_name(env: EnvSource, made: Any = None) -> str:
     return spec.id if spec is not None and spec.id else getattr(env, "__name__", repr(env))
 
 
+class EnvPool:
+    """Envs kept from one :func:`evaluate` call to the next (a Trainer's periodic evaluations).
+
+    Making a MuJoCo env compiles its model, which costs as much as tens of steps, so an
+    evaluation of short episodes spent most of its time making envs. A pool makes each slot's
+    env once and hands the same env to every later call. That changes no episode: every episode
+    starts with ``env.reset(seed=...)``, which sets all that an env made from a gymnasium id
+    carries (its RNG, the simulator state, TimeLimit's step count), so a kept env plays the same
+    episode as a new one (tested against fresh envs, mid-episode leftovers included). Only envs
+    made from an id are kept; a factory may return wrappers with state of their own (a running
+    observation normalisation), so it is called anew on every evaluation.
+    """
+
+    def __init__(self) -> None:
+        self._envs: dict[tuple[str, str, int | None], list[Any]] = {}
+
+    def take(self, env_id: str, n: int, *, env_kwargs: Mapping[str, Any] | None,
+             max_episode_steps: int | None) -> list[Any]:
+        """``n`` envs of ``env_id`` (made now where the pool holds fewer)."""
+        key = (env_id, repr(sorted((env_kwargs or {}).items())), max_episode_steps)
+        kept = self._envs.setdefault(key, [])
+        while len(kept) < n:
+            kept.append(make_env(env_id, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps))
+        return kept[:n]
+
+    def close(self) -> None:
+        """Close every kept env; the pool can be used again afterwards (it makes new ones)."""
+        envs = [e for kept in self._envs.values() for e in kept]
+        self._envs.clear()
+        _close_all(envs)
+
+
+def _close_all(envs: list[Any]) -> None:
+    for e in envs:
+        try:
+            e.close()
+        except Exception:  # noqa: BLE001 - one env failing to close must not leave the others open
+            pass
+
+
 @dataclass(frozen=True, kw_only=True)
 class EvalResult:
     """Per-policy, per-episode raw returns; ``returns[p][j]`` is policy p on the episode seeded ``seeds[j]``."""
@@ -200,7 +240,8 @@ class EvalSpec:
         if self.max_envs < 1:
             raise ConfigError(f"max_envs must be >= 1, got {self.max_envs}")
 
-    def run(self, act_fn: ActFn, *, num_policies: int, device: str | torch.device = "cpu") -> EvalResult:
+    def run(self, act_fn: ActFn, *, num_policies: int, device: str | torch.device = "cpu",
+            pool: EnvPool | None = None) -> EvalResult:
         return evaluate(
             act_fn,
             self.env,
@@ -212,6 +253,7 @@ class EvalSpec:
             references=self.references,
             max_envs=self.max_envs,
             device=device,
+            pool=pool,
         )
 
 
@@ -227,6 +269,7 @@ def evaluate(
     references: References | None = None,
     max_envs: int = 64,
     device: str | torch.device = "cpu",
+    pool: EnvPool | None = None,
 ) -> EvalResult:
     """Run ``episodes`` episodes of each of ``num_policies`` policies; return raw returns and lengths.
 
@@ -235,6 +278,8 @@ def evaluate(
     depend on P, so a policy's episodes (and the act noise it draws per slot) are the same
     however many policies are evaluated beside it. It is called under ``torch.no_grad()``. Box
     actions are clipped to the action space's bounds; Discrete actions are cast to int64.
+    With a ``pool`` the envs of a gymnasium id are taken from it and left in it (see
+    :class:`EnvPool`: the same episodes, without making the envs again).
     """
     from gymnasium.spaces import Box, Discrete
 
@@ -250,10 +295,14 @@ def evaluate(
 
     # One env per slot, stepped in a plain loop: only the slots whose episode is still running
     # (a vector env would step the idle ones too, and pay its autoreset and info bookkeeping).
+    pooled = pool is not None and isinstance(env, str)
     envs: list[Any] = []
     try:
-        for _ in range(n):
-            envs.append(make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps))
+        if pool is not None and isinstance(env, str):
+            envs = pool.take(env, n, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)
+        else:
+            for _ in range(n):
+                envs.append(make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps))
         first = envs[0]
         name = env_name(env, first)
         act_space, obs_space = first.action_space, first.observation_space
@@ -310,11 +359,8 @@ def evaluate(
                     episode[p, w] = -1  # idle: no longer stepped
                     active[i] = False
     finally:
-        for e in envs:
-            try:
-                e.close()
-            except Exception:  # noqa: BLE001 - one env failing to close must not leave the others open
-                pass
+        if not pooled:
+            _close_all(envs)
     assert not np.isnan(returns).any() and (lengths > 0).all()
     return EvalResult(
         env_id=name,

@@ -51,7 +51,7 @@ from offshift.algos.base import Agent
 from offshift.atomic import OutputError, atomic_path, check_writable, unwritable
 from offshift.buffer import Buffer
 from offshift.errors import CheckpointError, ConfigError, OffshiftError, TrainingError
-from offshift.evaluate import EvalResult, EvalSpec, agent_act_fn
+from offshift.evaluate import EnvPool, EvalResult, EvalSpec, agent_act_fn
 from offshift.records import (
     EvalPoint,
     RunRecord,
@@ -438,6 +438,7 @@ class Trainer:
         self.eval_spec = dataclasses.replace(
             eval_spec, episodes=config.eval_episodes, seed=config.seed, max_envs=config.max_eval_envs
         )
+        self.env_pool = EnvPool()  # the evaluation envs, made at the first evaluation, kept to the end
         self.templates = list(records)
         self.out_dir = Path(out_dir)
         self.key = checkpoint_key
@@ -667,7 +668,7 @@ class Trainer:
         saved = None if gen is None else gen.get_state()
         try:
             result = self.eval_spec.run(agent_act_fn(self.agent), num_policies=self.agent.num_policies,
-                                        device=self.device)
+                                        device=self.device, pool=self.env_pool)
         finally:
             if gen is not None and saved is not None:
                 gen.set_state(saved)
@@ -852,6 +853,7 @@ class Trainer:
         return out
 
     def _close_logs(self) -> None:
+        self.env_pool.close()
         if self.tb is not None:
             self.tb.close()
 

@@ -216,3 +216,62 @@ def test_envs_built_before_a_failure_are_closed():
     with pytest.raises(RuntimeError, match="no fourth env"):
         evaluate(lambda o: torch.zeros(*o.shape[:2], 1), factory, num_policies=1, episodes=5)
     assert len(made) == 3 and set(map(id, closed)) == set(map(id, made))
+
+
+def _linear_policy(obs: torch.Tensor) -> torch.Tensor:
+    """A fixed deterministic map of each observation to Hopper's 3 torques, different per policy."""
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(obs.shape[0], obs.shape[-1], 3, generator=g, dtype=obs.dtype)
+    return 0.2 * torch.tanh(torch.bmm(obs, w))
+
+
+@pytest.mark.parametrize(
+    ("env_id", "policy", "limits"),
+    [
+        ("Hopper-v5", _linear_policy, (40, 15)),
+        ("MountainCar-v0", lambda o: (o[..., 1] > 0).long() * 2, (60, 30)),
+        ("MiniGrid-Empty-Random-6x6-v0", lambda o: (o.sum(-1) * 7).long() % 3, (30, 12)),
+    ],
+)
+def test_kept_envs_play_the_same_episodes_as_new_ones(env_id, policy, limits):
+    from offshift.evaluate import EnvPool
+
+    pool = EnvPool()
+    kw = dict(num_policies=2, episodes=3)
+    try:
+        first = evaluate(policy, env_id, seed=3, max_episode_steps=limits[0], pool=pool, **kw)
+        kept = pool.take(env_id, 6, env_kwargs=None, max_episode_steps=limits[0])
+        for e in kept:  # leave every kept env mid-episode, its TimeLimit count part-used
+            e.reset(seed=123)
+            for _ in range(5):
+                e.step(e.action_space.sample())
+        again = evaluate(policy, env_id, seed=3, max_episode_steps=limits[0], pool=pool, **kw)
+        other = evaluate(policy, env_id, seed=4, max_episode_steps=limits[1], pool=pool, **kw)
+        assert pool.take(env_id, 6, env_kwargs=None, max_episode_steps=limits[0]) == kept  # the same envs
+    finally:
+        pool.close()
+    fresh = evaluate(policy, env_id, seed=3, max_episode_steps=limits[0], **kw)
+    fresh_other = evaluate(policy, env_id, seed=4, max_episode_steps=limits[1], **kw)
+    for got in (first, again):
+        assert got.returns == fresh.returns and got.lengths == fresh.lengths
+    assert other.returns == fresh_other.returns and other.lengths == fresh_other.lengths
+    assert max(max(x) for x in other.lengths) <= limits[1] < max(max(x) for x in fresh.lengths)
+
+
+def test_a_pool_makes_factory_envs_anew_and_close_empties_it():
+    from offshift.evaluate import EnvPool
+
+    made: list[gym.Env] = []
+
+    def factory():
+        made.append(gym.make("Pendulum-v1", max_episode_steps=5))
+        return made[-1]
+
+    pool = EnvPool()
+    for _ in range(2):
+        evaluate(lambda o: torch.zeros(*o.shape[:2], 1), factory, episodes=2, pool=pool)
+    assert len(made) == 4  # a factory's env may carry state of its own: never kept
+    evaluate(lambda o: torch.zeros(*o.shape[:2], 1), "Pendulum-v1", episodes=2, max_episode_steps=5, pool=pool)
+    assert len(pool.take("Pendulum-v1", 2, env_kwargs=None, max_episode_steps=5)) == 2
+    pool.close()
+    assert pool._envs == {}
