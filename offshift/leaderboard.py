@@ -52,7 +52,7 @@ import numpy as np
 from offshift import stats
 from offshift.atomic import atomic_path, check_writable, write_text_atomic
 from offshift.errors import OffshiftError
-from offshift.records import EvalPoint, RunRecord, code_version, load_records, now_iso, record_files
+from offshift.records import EvalPoint, RunRecord, code_version, host_kind, load_records, now_iso, record_files
 
 METRICS = ("eval", "train")
 TRAIN_WINDOW = 0.10
@@ -1309,11 +1309,12 @@ def check(records: Sequence[RunRecord], ref_dir: str | Path, *, exact: bool = Fa
 
 
 def _kind_hint(ref_dir: str | Path, records: Sequence[RunRecord]) -> str:
-    """Where the runs and the reference ran under different SIMD dispatch levels (the records'
-    ``machine.cpu_capability``), say so: float32 kernels round differently under each, and
-    training amplifies the difference, so exact agreement needs a host of the reference's kind."""
+    """Where the runs and the reference ran on different kinds of host (vendor, CPU family and
+    SIMD dispatch level, :func:`offshift.records.host_kind`), say so: float32 kernels round
+    differently on each, and training amplifies the difference, so exact agreement needs a host
+    of the reference's kind."""
     def kinds(recs: Iterable[RunRecord]) -> list[str]:
-        return sorted({str(r.machine.get("cpu_capability") or "unrecorded") for r in recs})
+        return sorted({host_kind(r.machine) for r in recs})
 
     path = Path(ref_dir)
     ref_results = (path if path.is_dir() else path.parent) / "results"
@@ -1324,8 +1325,8 @@ def _kind_hint(ref_dir: str | Path, records: Sequence[RunRecord]) -> str:
     mine = kinds(records)
     if ref_kinds == mine and "unrecorded" not in mine:
         return ""
-    return (f"; kernels of the runs {'/'.join(mine)}, of the reference {'/'.join(ref_kinds)}: float32 runs agree "
-            "exactly only between hosts of one kind (torch.backends.cpu.get_cpu_capability())")
+    return (f"; host of the runs {' / '.join(mine)}, of the reference {' / '.join(ref_kinds)}: float32 runs agree "
+            "exactly only between hosts of one kind (CPU vendor and family, torch.backends.cpu.get_cpu_capability())")
 
 
 def load_with_sources(paths: Sequence[str | Path]) -> tuple[list[RunRecord], list[str]]:

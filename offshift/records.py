@@ -430,10 +430,42 @@ def machine_info(device: str = "cpu") -> dict[str, Any]:
         # the SIMD kernels torch dispatches to (DEFAULT, AVX2, AVX512, ...): float32 results, and
         # with them whole training runs, are reproducible only between hosts of the same kind
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        # and the processor: the same dispatch level on another vendor's or generation's cores
+        # (MKL and oneDNN pick their kernels by CPU) rounds differently again
+        **cpu_identity(),
     }
     if str(device).startswith("cuda") and torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(torch.device(device))
     return info
+
+
+def cpu_identity(cpuinfo: str = "/proc/cpuinfo") -> dict[str, str | None]:
+    """``cpu_vendor``, ``cpu_family`` and ``cpu_model_name`` of the first processor in
+    ``cpuinfo`` (``GenuineIntel``, ``6``, ...); None each where the file is absent or silent."""
+    out: dict[str, str | None] = {"cpu_vendor": None, "cpu_family": None, "cpu_model_name": None}
+    fields = {"vendor_id": "cpu_vendor", "cpu family": "cpu_family", "model name": "cpu_model_name"}
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if not line.strip():
+                    break  # the end of the first processor's block
+                name, _, value = line.partition(":")
+                key = fields.get(name.strip())
+                if key is not None:
+                    out[key] = value.strip() or None
+    except OSError:
+        pass
+    return out
+
+
+def host_kind(machine: Mapping[str, Any]) -> str:
+    """The kind of host a run record's ``machine`` names, as far as it names it: vendor, CPU
+    family and SIMD dispatch level (``"AuthenticAMD family 26 AVX512"``); a float32 CPU run
+    reproduces bit for bit only on a host of the same kind. Parts a record lacks are left out
+    (records before 2026-12-21 carry only the dispatch level, records before 2026-12-17 none)."""
+    vendor, family, cap = machine.get("cpu_vendor"), machine.get("cpu_family"), machine.get("cpu_capability")
+    parts = [str(vendor) if vendor else None, f"family {family}" if family else None, str(cap) if cap else None]
+    return " ".join(p for p in parts if p) or "unrecorded"
 
 
 def now_iso() -> str:

@@ -153,3 +153,15 @@ def test_atomic_write_never_replaces_a_folder_with_a_file(tmp_path):
         write_text_atomic(folder, "{}", overwrite=True)
     assert (folder / "keep.txt").read_text() == "x"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]  # no temporary left behind
+
+
+def test_cpu_identity_reads_the_first_processor_and_tolerates_no_file(tmp_path):
+    from offshift.records import cpu_identity, host_kind
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: GenuineIntel\ncpu family\t: 6\nmodel name\t: Xeon X\n\n"
+                    "processor\t: 1\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel name\t: EPYC\n")
+    got = cpu_identity(str(info))
+    assert got == {"cpu_vendor": "GenuineIntel", "cpu_family": "6", "cpu_model_name": "Xeon X"}
+    assert host_kind({**got, "cpu_capability": "AVX2"}) == "GenuineIntel family 6 AVX2"
+    assert cpu_identity(str(tmp_path / "absent")) == {"cpu_vendor": None, "cpu_family": None, "cpu_model_name": None}

@@ -16,35 +16,59 @@ import torch
 
 from offshift.cli import main
 from offshift.evaluate import evaluate
-from offshift.records import EvalPoint, load_records
+from offshift.records import EvalPoint, host_kind, load_records, machine_info
 from offshift.sweep import sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PINNED = ROOT / "leaderboards" / "pinned-pendulum-tiny"
 # One reference per kind of host: float32 kernels round differently under each SIMD dispatch
-# level (torch.backends.cpu.get_cpu_capability()), and training amplifies the difference (on an
-# AVX2 host the AVX-512 reference's seeds come out 1e-8 to 2.4 % apart). Each reference's records
-# name the level they ran under in machine.cpu_capability; PINNED's records predate that field
-# and were made on an AVX-512 host (the matmul peak of that machine, 154-166 GFLOP/s on one
-# thread, is twice what AVX2 reaches).
-REFERENCES = {"AVX512": PINNED, "AVX2": ROOT / "leaderboards" / "pinned-pendulum-tiny-avx2"}
+# level (torch.backends.cpu.get_cpu_capability()) and, at one level, on another vendor's or CPU
+# family's cores (MKL and oneDNN choose their kernels by processor), and training amplifies the
+# difference: on an AVX2 host the AVX-512 reference's seeds come out 1e-8 to 2.4 % apart, and
+# on an AMD family-26 AVX-512 host 1e-8 relative and more. Each reference's records name their
+# host in machine (offshift.records.host_kind). The two older ones name less: PINNED's records
+# predate every such field and were made on an AVX-512 host (the matmul peak of that machine,
+# 154-166 GFLOP/s on one thread, is twice what AVX2 reaches), the AVX2 one names only the level.
+# A host takes the reference of its full kind, else the one of its dispatch level.
+REFERENCES = {
+    "AuthenticAMD family 26 AVX512": ROOT / "leaderboards" / "pinned-pendulum-tiny-amd26-avx512",
+    "AVX512": PINNED,
+    "AVX2": ROOT / "leaderboards" / "pinned-pendulum-tiny-avx2",
+}
+
+
+def reference_for(machine: dict) -> Path | None:
+    return REFERENCES.get(host_kind(machine)) or REFERENCES.get(str(machine.get("cpu_capability")))
 
 
 def test_each_kind_specific_reference_was_made_on_its_kind():
     for kind, ref in REFERENCES.items():
         records = load_records([ref / "results"])
         assert len(records) == 6
-        assert {r.machine.get("cpu_capability", "AVX512") for r in records} == {kind}, ref
+        made_on = {host_kind(r.machine) if " " in kind else r.machine.get("cpu_capability", "AVX512")
+                   for r in records}
+        assert made_on == {kind}, ref
+
+
+def test_a_host_takes_the_reference_of_its_full_kind_else_of_its_dispatch_level():
+    amd = {"cpu_vendor": "AuthenticAMD", "cpu_family": "26", "cpu_capability": "AVX512"}
+    assert reference_for(amd) == REFERENCES["AuthenticAMD family 26 AVX512"]
+    assert reference_for({**amd, "cpu_family": "25"}) == PINNED
+    assert reference_for({**amd, "cpu_vendor": "GenuineIntel", "cpu_capability": "AVX2"}) == REFERENCES["AVX2"]
+    assert reference_for({**amd, "cpu_capability": "DEFAULT"}) is None
+    assert host_kind(amd) == "AuthenticAMD family 26 AVX512" and host_kind({}) == "unrecorded"
 
 
 def test_pinned_sweep_reproduces_the_committed_leaderboard_exactly(tmp_path, capsys):
-    kind = torch.backends.cpu.get_cpu_capability()
-    if kind not in REFERENCES:
-        pytest.skip(f"no pinned reference for a {kind} host (references: {sorted(REFERENCES)})")
+    machine = machine_info()
+    ref = reference_for(machine)
+    if ref is None:
+        pytest.skip(f"no pinned reference for a {host_kind(machine)} host (references: {sorted(REFERENCES)}); "
+                    f"make one by running {PINNED / 'spec.toml'} on such a host")
     out = sweep(PINNED / "spec.toml", tmp_path / "res", progress=False)
     assert out["completed"] == 3 and out["failed"] == 0
     capsys.readouterr()
-    assert main(["check", str(tmp_path / "res"), "--against", str(REFERENCES[kind]), "--exact", "--two-sided"]) == 0
+    assert main(["check", str(tmp_path / "res"), "--against", str(ref), "--exact", "--two-sided"]) == 0
     summary = capsys.readouterr().out.strip().splitlines()[-1]
     assert summary.startswith("2 ok, 0 regressed, 0 improved, 0 differs, 0 missing, 0 new"), summary
 
@@ -96,5 +120,5 @@ def test_an_exact_mismatch_names_the_kinds_of_host_when_they_differ(tmp_path, ca
     assert main(["check", str(folder), "--against", str(ref), "--exact"]) == 1
     err = capsys.readouterr().err
     assert "DIFFERS" in err and "seed 0:" in err
-    named = f"kernels of the runs {kind}, of the reference AVX2" in err
+    named = f"host of the runs {kind}, of the reference AVX2" in err
     assert named == (kind != "AVX2"), err

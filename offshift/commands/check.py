@@ -20,8 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--against", required=True, help="reference leaderboard folder (or its leaderboard.csv)")
     p.add_argument("--exact", action="store_true",
                    help="also fail when a seed's score is not exactly the reference's (a deterministic CPU reference, "
-                   "made on a host of the same kind: runs agree exactly only under the same SIMD dispatch level, "
-                   "which each record names in machine.cpu_capability)")
+                   "made on a host of the same kind: runs agree exactly only on the same CPU vendor and family under "
+                   "the same SIMD dispatch level, which each record names in machine.cpu_vendor, cpu_family and "
+                   "cpu_capability)")
     p.add_argument("--two-sided", action="store_true", help="also fail when a mean lies above the interval")
     p.add_argument("--allow-missing", action="store_true", help="pass although some reference rows have no runs")
     # the default now; kept for old scripts
