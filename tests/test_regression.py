@@ -21,15 +21,16 @@ from offshift.sweep import sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PINNED = ROOT / "leaderboards" / "pinned-pendulum-tiny"
-# One reference per kind of host: float32 kernels round differently under each SIMD dispatch
-# level (torch.backends.cpu.get_cpu_capability()) and, at one level, on another vendor's or CPU
-# family's cores (MKL and oneDNN choose their kernels by processor), and training amplifies the
-# difference: on an AVX2 host the AVX-512 reference's seeds come out 1e-8 to 2.4 % apart, and
-# on an AMD family-26 AVX-512 host 1e-8 relative and more. Each reference's records name their
-# host in machine (offshift.records.host_kind). The two older ones name less: PINNED's records
-# predate every such field and were made on an AVX-512 host (the matmul peak of that machine,
-# 154-166 GFLOP/s on one thread, is twice what AVX2 reaches), the AVX2 one names only the level.
-# A host takes the reference of its full kind, else the one of its dispatch level.
+# One reference per kind of host: float32 kernels round differently on different processors
+# (MKL and oneDNN choose their kernels by CPU) and under different SIMD dispatch levels
+# (torch.backends.cpu.get_cpu_capability(); ATEN_CPU_CAPABILITY=default moved every seed on an
+# AVX2 host), and training amplifies the difference: PINNED's seeds come out 1e-8 to 2.4 % apart
+# on the AVX2 host of 2026-12-17 and on the AMD family-26 AVX-512 host of 2026-12-21, whose
+# two references agree bit for bit. Each reference's records name their host in machine
+# (offshift.records.host_kind); the two older ones name less: PINNED's records predate every such
+# field and were made on an AVX-512 host (its matmul peak, 154-166 GFLOP/s on one thread, is
+# twice the AVX2 host's), the AVX2 one names only the level. A host takes the reference of its
+# full kind, else the one of its dispatch level.
 REFERENCES = {
     "AuthenticAMD family 26 AVX512": ROOT / "leaderboards" / "pinned-pendulum-tiny-amd26-avx512",
     "AVX512": PINNED,
