@@ -159,7 +159,9 @@ class EnvPool:
     carries (its RNG, the simulator state, TimeLimit's step count), so a kept env plays the same
     episode as a new one (tested against fresh envs, mid-episode leftovers included). Only envs
     made from an id are kept; a factory may return wrappers with state of their own (a running
-    observation normalisation), so it is called anew on every evaluation.
+    observation normalisation), so it is called anew on every evaluation. The kept envs hold
+    their memory until :meth:`close` (about 1.3 MB per Hopper-v5 env: 60 for 12 policies of 5
+    episodes).
     """
 
     def __init__(self) -> None:
