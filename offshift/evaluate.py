@@ -34,7 +34,7 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -297,11 +297,11 @@ def evaluate(
 
     # One env per slot, stepped in a plain loop: only the slots whose episode is still running
     # (a vector env would step the idle ones too, and pay its autoreset and info bookkeeping).
-    pooled = pool is not None and isinstance(env, str)
+    pooled = pool if isinstance(env, str) else None  # a factory's envs are never kept
     envs: list[Any] = []
     try:
-        if pool is not None and isinstance(env, str):
-            envs = pool.take(env, n, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)
+        if pooled is not None:
+            envs = pooled.take(cast(str, env), n, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps)
         else:
             for _ in range(n):
                 envs.append(make_env(env, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps))
@@ -361,7 +361,7 @@ def evaluate(
                     episode[p, w] = -1  # idle: no longer stepped
                     active[i] = False
     finally:
-        if not pooled:
+        if pooled is None:
             _close_all(envs)
     assert not np.isnan(returns).any() and (lengths > 0).all()
     return EvalResult(
