@@ -543,14 +543,14 @@ class Trainer:
             self.wall_time = wall_at_start + time.perf_counter() - t_session
             pbar.close()
             self._write_records(status, error)
-            self._close_logs()
+            self._close()
             raise
         except _NonFinite as nf:
             self.wall_time = wall_at_start + time.perf_counter() - t_session
             pbar.close()
             message = self._nonfinite_message(nf)
             self._write_records("failed", message)
-            self._close_logs()
+            self._close()
             raise TrainingError(message) from None
         except BaseException as exc:
             self.wall_time = wall_at_start + time.perf_counter() - t_session
@@ -558,12 +558,12 @@ class Trainer:
             full = unwritable(exc)
             if full is None:
                 self._write_records("failed", f"{type(exc).__name__}: {exc}")
-                self._close_logs()
+                self._close()
                 raise
             # The folder cannot take output (full, read-only): the run did not fail, its disk did. The
             # last checkpoint and records stay as they were; --resume continues once there is room.
             try:
-                self._close_logs()
+                self._close()
             except OSError:
                 pass
             for log in ("log.csv", "eval.csv", "episodes.csv"):
@@ -579,7 +579,7 @@ class Trainer:
         pbar.close()
         self.wall_time = wall_at_start + time.perf_counter() - t_session
         records = self._write_records(status, error)
-        self._close_logs()
+        self._close()
         return records
 
     # -- one step -----------------------------------------------------------------------
@@ -852,7 +852,8 @@ class Trainer:
             out.append(rec)
         return out
 
-    def _close_logs(self) -> None:
+    def _close(self) -> None:
+        """Release what the run holds: the kept evaluation envs and the TensorBoard writer."""
         self.env_pool.close()
         if self.tb is not None:
             self.tb.close()
