@@ -307,14 +307,15 @@ def tanh_gaussian_log_prob(
 def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
     """Adam over stacked member weights: elementwise, so it equals one Adam per member.
 
-    Fused where the build supports it (CPU and CUDA in torch >= 2.4), else foreach.
-    No gradient-norm clipping anywhere: a global norm would couple the members.
+    ``foreach``, not ``fused``: torch's fused CPU kernel steps a tensor's vectorised body and
+    its scalar tail with different rounding, so the members whose parameters fall in the last
+    ``numel % width`` elements drifted apart from identical ones within a few updates
+    (tests/test_member_invariance.py; BCQ small with 5 identical members split at update 6).
+    The foreach ops round every element alike. A checkpoint written by a fused optimizer
+    resumes fused (torch restores the flag with the state), so a run finishes as it began. No
+    gradient-norm clipping anywhere: a global norm would couple the members.
     """
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(params, lr=lr, foreach=True)
+    return torch.optim.Adam(list(params), lr=lr, foreach=True)
 
 
 def batch_tensors(
