@@ -24,18 +24,24 @@ PINNED = ROOT / "leaderboards" / "pinned-pendulum-tiny"
 # One reference per kind of host: float32 kernels round differently on different processors
 # (MKL and oneDNN choose their kernels by CPU) and under different SIMD dispatch levels
 # (torch.backends.cpu.get_cpu_capability(); ATEN_CPU_CAPABILITY=default moved every seed on an
-# AVX2 host), and training amplifies the difference: PINNED's seeds come out 1e-8 to 2.4 % apart
-# on the AVX2 host of 2026-12-17 and on the AMD family-26 AVX-512 host of 2026-12-21, whose
-# two references agree bit for bit. Each reference's records name their host in machine
-# (offshift.records.host_kind); the two older ones name less: PINNED's records predate every such
-# field and were made on an AVX-512 host (its matmul peak, 154-166 GFLOP/s on one thread, is
-# twice the AVX2 host's), the AVX2 one names only the level. A host takes the reference of its
-# full kind, else the one of its dispatch level.
+# AVX2 host), and training amplifies the difference: PINNED's seeds came out 1e-8 to 2.4 % apart
+# on an AVX2 host and on an AMD family-26 AVX-512 host, whose two references agreed bit for bit.
+# Each reference's records name their host in machine (offshift.records.host_kind). A host takes
+# the reference of its full kind, else the one of its dispatch level.
+#
+# Since Adam steps with foreach ops (commit d469aa8; the fused kernel before made a member's
+# numbers depend on its place), every trained number differs from what the code before made.
+# The two current references were made on an AMD family-26 host, the AVX2 one under
+# ATEN_CPU_CAPABILITY=avx2: with the code before the change, that stand-in reproduced the
+# reference made on a real AVX2 host (vendor unrecorded) bit for bit. PINNED's own records were
+# made on an AVX-512 host of another kind (vendor unrecorded, matmul peak 154-166 GFLOP/s) by the
+# code before the change. They stay committed as what that code made, but no host of that kind
+# has been at hand since, so such a host has no current reference and the exact check skips there.
 REFERENCES = {
     "AuthenticAMD family 26 AVX512": ROOT / "leaderboards" / "pinned-pendulum-tiny-amd26-avx512",
-    "AVX512": PINNED,
     "AVX2": ROOT / "leaderboards" / "pinned-pendulum-tiny-avx2",
 }
+OUTDATED = {"AVX512": PINNED}  # made by the fused-Adam code; kept as its record, not compared against
 
 
 def reference_for(machine: dict) -> Path | None:
@@ -54,7 +60,7 @@ def test_each_kind_specific_reference_was_made_on_its_kind():
 def test_a_host_takes_the_reference_of_its_full_kind_else_of_its_dispatch_level():
     amd = {"cpu_vendor": "AuthenticAMD", "cpu_family": "26", "cpu_capability": "AVX512"}
     assert reference_for(amd) == REFERENCES["AuthenticAMD family 26 AVX512"]
-    assert reference_for({**amd, "cpu_family": "25"}) == PINNED
+    assert reference_for({**amd, "cpu_family": "25"}) is None  # AVX-512 of another kind: OUTDATED only
     assert reference_for({**amd, "cpu_vendor": "GenuineIntel", "cpu_capability": "AVX2"}) == REFERENCES["AVX2"]
     assert reference_for({**amd, "cpu_capability": "DEFAULT"}) is None
     assert host_kind(amd) == "AuthenticAMD family 26 AVX512" and host_kind({}) == "unrecorded"
@@ -64,8 +70,10 @@ def test_pinned_sweep_reproduces_the_committed_leaderboard_exactly(tmp_path, cap
     machine = machine_info()
     ref = reference_for(machine)
     if ref is None:
-        pytest.skip(f"no pinned reference for a {host_kind(machine)} host (references: {sorted(REFERENCES)}); "
-                    f"make one by running {PINNED / 'spec.toml'} on such a host")
+        outdated = OUTDATED.get(str(machine.get("cpu_capability")))
+        why = f"; {outdated.name} was made by the code before foreach Adam" if outdated else ""
+        pytest.skip(f"no current pinned reference for a {host_kind(machine)} host (references: {sorted(REFERENCES)}"
+                    f"{why}); make one by running {PINNED / 'spec.toml'} on such a host")
     out = sweep(PINNED / "spec.toml", tmp_path / "res", progress=False)
     assert out["completed"] == 3 and out["failed"] == 0
     capsys.readouterr()
@@ -121,5 +129,8 @@ def test_an_exact_mismatch_names_the_kinds_of_host_when_they_differ(tmp_path, ca
     assert main(["check", str(folder), "--against", str(ref), "--exact"]) == 1
     err = capsys.readouterr().err
     assert "DIFFERS" in err and "seed 0:" in err
-    named = f"host of the runs {kind}, of the reference AVX2" in err
+    machine = load_records([ref / "results"])[0].machine
+    mine, theirs = host_kind({**machine, "cpu_capability": kind}), host_kind(machine)
+    assert theirs.endswith("AVX2")
+    named = f"host of the runs {mine}, of the reference {theirs}" in err
     assert named == (kind != "AVX2"), err
