@@ -140,7 +140,7 @@ def twin(params, x):
 
 
 def adam(params, grads, m, v, t, lr, b1=0.9, b2=0.999, eps=1e-8):
-    """torch.optim.Adam (fused CPU kernel's formula), ``t`` the 1-based step."""
+    """torch.optim.Adam's formula (lerp of the first moment, sqrt(v)/sqrt(bc2) + eps), ``t`` the 1-based step."""
     tm = jax.tree_util.tree_map
     m = tm(lambda m_, g: m_ + (g - m_) * (1 - b1), m, grads)
     v = tm(lambda v_, g: v_ * b2 + (1 - b2) * g * g, v, grads)

@@ -32,14 +32,19 @@ OFFLINE = {
 def unequal_members(state: dict[str, torch.Tensor], members: int) -> list[str]:
     """The state tensors (parameters, targets, optimizer moments) whose member slices are not all
     bitwise equal to member 0's. A leading axis of 2M is the twin critics (Q1 of every member,
-    then Q2); an axis of any other length is not a member axis (BCQ's shared VAE, step counts)."""
-    bad = []
+    then Q2); a leading axis of 1 is a net all members share (BCQ's VAE, RND's nets), and 0-d
+    tensors are step counts. Every other tensor must have a member axis, so nothing is skipped
+    by accident."""
+    bad, checked = [], 0
     for name, t in state.items():
-        if t.dim() == 0 or t.shape[0] not in (members, 2 * members):
+        if t.dim() == 0 or t.dtype == torch.uint8 or t.shape[0] == 1:  # step counts, generator states, shared nets
             continue
+        assert t.shape[0] in (members, 2 * members), f"{name}: leading axis {t.shape[0]} is no member axis"
+        checked += 1
         v = t.reshape(-1, members, *t.shape[1:]) if t.shape[0] == 2 * members else t[None]
         if not all(torch.equal(v[:, m], v[:, 0]) for m in range(1, members)):
             bad.append(name)
+    assert checked >= 12, f"only {checked} member tensors in the state"
     return bad
 
 
@@ -61,7 +66,9 @@ def test_identical_offline_members_stay_bitwise_equal(case, members):
 @pytest.mark.parametrize("name", ["dqn", "rnd"])
 def test_identical_dqn_members_stay_bitwise_equal(name):
     members = 5
-    extra = dict(rnd_hidden=(32, 32), rnd_out=16) if name == "rnd" else {}
+    # RND's nets are shared; with the bonus computed per minibatch row ("sample") it enters the
+    # Q update, which the default ("insert": the collector stores it in the reward) does not
+    extra = dict(rnd_hidden=(32, 32), rnd_out=16, rnd_bonus_timing="sample") if name == "rnd" else {}
     # The shifts name the members; the update reads only the reward columns (the collector
     # writes r + b_m there), so identical columns make identical members.
     shifts = tuple(0.1 * m for m in range(members))

@@ -42,6 +42,7 @@ REFERENCES = {
     "AVX2": ROOT / "leaderboards" / "pinned-pendulum-tiny-avx2",
 }
 OUTDATED = {"AVX512": PINNED}  # made by the fused-Adam code; kept as its record, not compared against
+CURRENT = REFERENCES["AuthenticAMD family 26 AVX512"]
 
 
 def reference_for(machine: dict) -> Path | None:
@@ -55,6 +56,15 @@ def test_each_kind_specific_reference_was_made_on_its_kind():
         made_on = {host_kind(r.machine) if " " in kind else r.machine.get("cpu_capability", "AVX512")
                    for r in records}
         assert made_on == {kind}, ref
+
+
+def test_the_current_references_were_made_by_the_foreach_adam_code_and_the_outdated_one_before():
+    def commits(ref: Path) -> set[str]:
+        return {str(r.code.commit) if r.code else "none" for r in load_records([ref / "results"])}
+
+    for ref in REFERENCES.values():
+        assert commits(ref) == {"d469aa8001fb3050e0fb59fa52a4299842b9bc42"}, ref  # remake: update this
+    assert all("d469aa8001fb3050e0fb59fa52a4299842b9bc42" not in commits(ref) for ref in OUTDATED.values())
 
 
 def test_a_host_takes_the_reference_of_its_full_kind_else_of_its_dispatch_level():
@@ -73,7 +83,7 @@ def test_pinned_sweep_reproduces_the_committed_leaderboard_exactly(tmp_path, cap
         outdated = OUTDATED.get(str(machine.get("cpu_capability")))
         why = f"; {outdated.name} was made by the code before foreach Adam" if outdated else ""
         pytest.skip(f"no current pinned reference for a {host_kind(machine)} host (references: {sorted(REFERENCES)}"
-                    f"{why}); make one by running {PINNED / 'spec.toml'} on such a host")
+                    f"{why}); make one by running {PINNED / 'spec.toml'} on such a host and add it to REFERENCES")
     out = sweep(PINNED / "spec.toml", tmp_path / "res", progress=False)
     assert out["completed"] == 3 and out["failed"] == 0
     capsys.readouterr()
@@ -86,7 +96,7 @@ def _policy_records(folder: Path, act) -> Path:
     """The committed pinned records with their final evaluation replaced by ``act``'s, on the
     same evaluation seeds (what a broken agent would have recorded)."""
     folder.mkdir()
-    for i, rec in enumerate(load_records([PINNED / "results"])):
+    for i, rec in enumerate(load_records([CURRENT / "results"])):
         res = evaluate(act, rec.eval_env or rec.env_id, episodes=len(rec.eval_seeds), seed=rec.seed)
         assert res.seeds == rec.eval_seeds  # the same start states as the pinned run
         point = EvalPoint(step=rec.final.step, mean_return=res.mean_returns[0], std_return=res.std_returns[0],
@@ -103,14 +113,14 @@ def test_a_policy_that_is_not_the_pinned_one_fails(tmp_path, capsys, policy):
     folder = _policy_records(tmp_path / policy, act)
     means = [r.final.mean_return for r in load_records([folder])]
     capsys.readouterr()
-    assert main(["check", str(folder), "--against", str(PINNED), "--exact"]) == 1
+    assert main(["check", str(folder), "--against", str(CURRENT), "--exact"]) == 1
     out = capsys.readouterr()
     assert "0 ok" in out.out and ("DIFFERS" in out.err or "REGRESSED" in out.err), (out.out, out.err, means)
     if policy == "zero":
         # zero torque scores about -1142, above the pinned reference: the interval check alone
         # calls it "improved", which is why the pinned check is exact
         assert np.mean(means) == pytest.approx(-1142, abs=5)
-        assert main(["check", str(folder), "--against", str(PINNED)]) == 0
+        assert main(["check", str(folder), "--against", str(CURRENT)]) == 0
 
 
 @pytest.mark.parametrize("kind", ["AVX2", "DEFAULT"])
