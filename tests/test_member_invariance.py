@@ -48,6 +48,14 @@ def unequal_members(state: dict[str, torch.Tensor], members: int) -> list[str]:
     return bad
 
 
+def assert_members_equal(agent, members: int, step: int) -> None:
+    """After each of the first ten updates, then every tenth (a split never heals)."""
+    if step > 9 and step % 10 != 9:
+        return
+    bad = unequal_members(snapshot(agent), members)
+    assert not bad, f"update {step}: members differ in {bad[:4]}"
+
+
 @pytest.mark.parametrize("members", [5, 7])
 @pytest.mark.parametrize("case", sorted(OFFLINE))
 def test_identical_offline_members_stay_bitwise_equal(case, members):
@@ -57,10 +65,7 @@ def test_identical_offline_members_stay_bitwise_equal(case, members):
     buf = buffer_for(random_transitions(300, seed=4), [1.0] * members, seed=5)
     for step in range(60):
         agent.update(buf.sample(cfg.batch_size))
-        if step > 9 and step % 10 != 9:
-            continue
-        bad = unequal_members(snapshot(agent), members)
-        assert not bad, f"update {step}: members differ in {bad[:4]}"
+        assert_members_equal(agent, members, step)
 
 
 @pytest.mark.parametrize("name", ["dqn", "rnd"])
@@ -78,8 +83,5 @@ def test_identical_dqn_members_stay_bitwise_equal(name):
         r = torch.randn(32, 1, generator=g).expand(32, members).contiguous()
         agent.update(Batch(torch.randn(32, 4, generator=g), torch.randint(0, 3, (32,), generator=g), r,
                            torch.randn(32, 4, generator=g), (torch.rand(32, generator=g) < 0.25).float()))
-        if step > 9 and step % 10 != 9:
-            continue
-        bad = unequal_members(snapshot(agent), members)
-        assert not bad, f"update {step}: members differ in {bad[:4]}"
+        assert_members_equal(agent, members, step)
 
