@@ -49,7 +49,7 @@ def unequal_members(state: dict[str, torch.Tensor], members: int) -> list[str]:
 
 
 def assert_members_equal(agent, members: int, step: int) -> None:
-    """After each of the first ten updates, then every tenth (a split never heals)."""
+    """After each of the first ten updates, then every tenth (no split seen so far has healed)."""
     if step > 9 and step % 10 != 9:
         return
     bad = unequal_members(snapshot(agent), members)
