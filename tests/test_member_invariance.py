@@ -84,4 +84,3 @@ def test_identical_dqn_members_stay_bitwise_equal(name):
         agent.update(Batch(torch.randn(32, 4, generator=g), torch.randint(0, 3, (32,), generator=g), r,
                            torch.randn(32, 4, generator=g), (torch.rand(32, generator=g) < 0.25).float()))
         assert_members_equal(agent, members, step)
-

@@ -43,6 +43,7 @@ REFERENCES = {
 }
 OUTDATED = {"AVX512": PINNED}  # made by the fused-Adam code; kept as its record, not compared against
 CURRENT = REFERENCES["AuthenticAMD family 26 AVX512"]
+REMADE_AT = "d469aa8001fb3050e0fb59fa52a4299842b9bc42"  # the commit whose code made every current reference
 
 
 def reference_for(machine: dict) -> Path | None:
@@ -63,8 +64,8 @@ def test_the_current_references_were_made_by_the_foreach_adam_code_and_the_outda
         return {str(r.code.commit) if r.code else "none" for r in load_records([ref / "results"])}
 
     for ref in REFERENCES.values():
-        assert commits(ref) == {"d469aa8001fb3050e0fb59fa52a4299842b9bc42"}, ref  # remake: update this
-    assert all("d469aa8001fb3050e0fb59fa52a4299842b9bc42" not in commits(ref) for ref in OUTDATED.values())
+        assert commits(ref) == {REMADE_AT}, ref  # remade: update REMADE_AT
+    assert all(REMADE_AT not in commits(ref) for ref in OUTDATED.values())
 
 
 def test_a_host_takes_the_reference_of_its_full_kind_else_of_its_dispatch_level():
