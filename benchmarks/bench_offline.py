@@ -391,13 +391,8 @@ def d3rlpy_rates(args: argparse.Namespace) -> dict[str, float] | str:
                 "e.g. python3 -m venv /work/bench-venv && /work/bench-venv/bin/pip install torch==2.13.0 d3rlpy)")
     cmd = [python, os.path.abspath(__file__), "--d3rlpy-worker", "--threads", str(args.threads),
            "--seconds", str(args.seconds), "--presets", args.presets]
-    env = dict(os.environ)
-    if args.malloc == "tuned":  # the same thresholds, by glibc's own environment variables
-        from offshift.allocator import MMAP_THRESHOLD, TRIM_THRESHOLD
-
-        env.update(MALLOC_MMAP_THRESHOLD_=str(MMAP_THRESHOLD), MALLOC_TRIM_THRESHOLD_=str(TRIM_THRESHOLD))
     try:
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=1800, env=env)
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=1800)
     except (OSError, subprocess.SubprocessError) as e:
         err = getattr(e, "stderr", "") or ""
         return f"d3rlpy run with {python} failed: {e} {err.strip().splitlines()[-1:] if err else ''}"
@@ -449,19 +444,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--slices", default=None, metavar="KIB,KIB,...",
                    help="only compare CQL small's row-slice sizes (common.CPU_SLICE_BYTES, in KiB), alternated")
     p.add_argument("--tcmalloc", action="store_true", help=f"re-exec with LD_PRELOAD={TCMALLOC}")
-    p.add_argument("--malloc", choices=("tuned", "default"), default="tuned",
-                   help="glibc's thresholds as offshift's commands set them (offshift.allocator; every side "
-                        "measured in this process and the d3rlpy worker alike), or glibc's defaults")
     args = p.parse_args(argv)
     if args.tcmalloc:
         reexec_with_tcmalloc(__file__, argv)
-    malloc = "malloc: the parent's (MALLOC_*_THRESHOLD_ in the environment)"
-    if not args.d3rlpy_worker:  # the worker may run in a virtualenv without offshift
-        from offshift.allocator import ENV, tune_malloc
-
-        if args.malloc == "default":
-            os.environ[ENV] = "default"
-        malloc = tune_malloc()
     presets = args.presets.split(",")
     pinned = pin_to_one_cpu() if args.threads == 1 and not args.no_pin else None
 
@@ -488,7 +473,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"torch {torch.__version__}, {args.threads} thread(s), {args.seconds:g} s per measurement, "
           f"Hopper-sized data (obs {OBS_DIM}, action {ACT_DIM}); {os.cpu_count()} cpus, "
           + (f"pinned to cpu {pinned}" if pinned is not None else "not pinned")
-          + f", LD_PRELOAD={os.environ.get('LD_PRELOAD', '')!r}, {malloc}, {load()}")
+          + f", LD_PRELOAD={os.environ.get('LD_PRELOAD', '')!r}, {load()}")
     peak, peak_cpu = matmul_peaks()
     print(f"fp32 matmul peak (2048^3, best of 8): {peak / 1e9:.1f} GFLOP/s by wall time, "
           f"{peak_cpu / 1e9:.1f} per CPU-second   [{load()}]")

@@ -19,7 +19,6 @@ quote without the machine it ran on: the script prints it.
 from __future__ import annotations
 
 import argparse
-import os
 import platform
 import statistics
 import time
@@ -83,20 +82,13 @@ def main() -> None:
     p.add_argument("--env-steps", type=int, default=1000, help="timed env steps per algorithm")
     p.add_argument("--fill", type=int, default=5000, help="transitions collected before timing")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes of the evaluation-rate comparison")
-    p.add_argument("--malloc", choices=("tuned", "default"), default="tuned",
-                   help="glibc's thresholds as offshift's commands set them (offshift.allocator), or its defaults")
     args = p.parse_args()
-    from offshift.allocator import ENV, tune_malloc
-
-    if args.malloc == "default":
-        os.environ[ENV] = "default"
-    malloc = tune_malloc()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
 
     print(f"# offshift online throughput | torch {torch.__version__} | {platform.processor() or platform.machine()} "
           f"| device {device}{' ' + torch.cuda.get_device_name(device) if device.type == 'cuda' else ''} "
-          f"| threads {torch.get_num_threads()} | {malloc}")
+          f"| threads {torch.get_num_threads()}")
     setups = {label: setup(algo, env, ov, args.device, args.fill) for label, algo, env, ov in CASES}
 
     # TD3 and the K=3 arms alternate in rounds: the ratios are measured under the same conditions.

@@ -14,7 +14,6 @@ import sys
 from collections.abc import Sequence
 
 from offshift import __version__
-from offshift.allocator import tune_malloc
 from offshift.errors import OffshiftError
 
 # Order is the order shown in --help.
@@ -41,7 +40,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # The exact command, recorded in run records and leaderboard headers.
     args.command_line = shlex.join(["offshift", *argv])
-    tune_malloc()  # an update's buffers stay in the heap between updates (offshift.allocator)
     try:
         result = args.func(args)
     except OffshiftError as exc:

@@ -738,16 +738,9 @@ def _worker_init(parent: int, started: Any = None) -> None:
     when its parent dies (``PR_SET_PDEATHSIG``); elsewhere (and for the race where the parent
     died before this ran) a watchdog thread exits as soon as the parent is gone. A killed job
     resumes from its last checkpoint on the next sweep (its lock is stale then).
-
-    The worker is offshift's own process, so its malloc is tuned as the command line's is
-    (:func:`offshift.allocator.tune_malloc`; ``OFFSHIFT_MALLOC=default`` is inherited).
     """
     import signal
     import threading
-
-    from offshift.allocator import tune_malloc
-
-    tune_malloc()
 
     if sys.platform.startswith("linux"):
         try:
