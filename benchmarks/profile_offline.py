@@ -15,6 +15,16 @@ One thread, Hopper-sized synthetic data as in ``bench_offline.py``, the post-war
 * the Python/dispatch share: wall time per update minus the summed self time of all ops.
 
 Profiler figures taken on a busy machine inflate every op alike; the shares are what matter.
+
+Page faults: this process builds its agent on synthetic data and frees no large buffer first, so
+glibc's dynamic mmap/trim thresholds stay low and the update's buffers are handed back to the
+kernel and faulted in again every update (BCQ small M = 6: ~1,600 faults per update, ~30 % of
+its time, 2026-12-21). A real run does not see this: loading the dataset frees a large buffer,
+which raises the thresholds, and ``offshift train`` (BCQ small, six shifts) or ``offshift
+online`` (RRS) fault and run alike with and without fixed thresholds (``mallopt``). So
+:func:`make` frees one 24 MiB buffer first, as a run's data loading does (BCQ small M = 6 then
+has 0.7 faults per update); bench_offline.py measures after its 2048^3 matmul peak, which does
+the same.
 """
 
 from __future__ import annotations
@@ -36,7 +46,11 @@ def load() -> str:
 
 
 def make(algo: str, members: int):
+    import torch
+
     from offshift.algos.registry import Spaces
+
+    torch.ones(24 << 18)  # a freed 24 MiB buffer raises glibc's thresholds, as loading a dataset does
 
     mod, cfg = BO.offshift_config(algo, "small", False)
     spaces = Spaces(obs_shape=(BO.OBS_DIM,), discrete=False, action_dim=BO.ACT_DIM,
