@@ -16,8 +16,8 @@ One thread, Hopper-sized synthetic data as in ``bench_offline.py``, the post-war
 
 Profiler figures taken on a busy machine inflate every op alike; the shares are what matter.
 
-Page faults: this process builds its agent on synthetic data and frees no large buffer first, so
-glibc's dynamic mmap/trim thresholds stay low and the update's buffers are handed back to the
+Page faults: a bare process that builds its agent on synthetic data and frees no large buffer
+first keeps glibc's dynamic mmap/trim thresholds low, so the update's buffers are handed back to the
 kernel and faulted in again every update (BCQ small M = 6: ~1,600 faults per update, ~30 % of
 its time, 2026-12-21). A real run does not see this: loading the dataset frees a large buffer,
 which raises the thresholds, and ``offshift train`` (BCQ small, six shifts) or ``offshift
