@@ -15,6 +15,7 @@ import torch
 from offshift.cli import main as cli_main
 from offshift.errors import CheckpointError, ConfigError, DatasetError
 from offshift.online import OnlineRunConfig, build, train_online
+from offshift.records import load_records
 from offshift.relabel import shifted_rewards
 from offshift.trainer import list_checkpoints
 
@@ -311,10 +312,15 @@ def test_cli_online_run_and_errors(tmp_path, capsys):
     rc = cli_main([
         "online", "--algo", "dqn", "--env", "MiniGrid-FourRooms-7x7-v0", "--steps", "60", "--shift", "-0.5",
         "--set", "hidden=[16,16]", "--eval-every", "0", "--eval-episodes", "1", "--buffer-size", "100",
-        "--no-progress", "--out", str(tmp_path / "run"),
+        "--threads", "2", "--no-progress", "--out", str(tmp_path / "run"),
     ])
+    try:
+        assert torch.get_num_threads() == 2  # --threads is applied, as `train`'s is
+    finally:
+        torch.set_num_threads(1)
     assert rc == 0
     assert "completed" in capsys.readouterr().out
+    assert "--threads=2" in load_records([tmp_path / "run" / "records"])[0].command
     for argv, match in [
         (["--algo", "td3", "--env", "MountainCar-v0"], "continuous"),
         (["--algo", "dqn", "--env", "Hopper-v5"], "discrete"),
@@ -340,6 +346,7 @@ def test_cli_online_run_and_errors(tmp_path, capsys):
         (["--algo", "td3", "--eval-every", "-5"], "eval_every"),
         (["--algo", "td3", "--checkpoint-every", "-1"], "checkpoint_every"),
         (["--algo", "td3", "--log-every", "0"], "log_every"),
+        (["--algo", "td3", "--threads", "0"], "--threads"),
         (["--algo", "ensemble-td3", "--shift-range", "1.0"], "shift_range applies to rrs"),
         (["--algo", "bootstrapped-td3", "--shift-range", "1.0"], "shift_range applies to rrs"),
         (["--algo", "td3", "--switch-every", "10"], "switch_every applies"),

@@ -158,6 +158,23 @@ def canonical_command(args: argparse.Namespace, command: str) -> str:
     return shlex.join(parts)
 
 
+def add_threads_flag(parser: argparse.ArgumentParser) -> None:
+    """``--threads N``: torch's intra-op CPU threads, in every training command (checked by :func:`check_threads`)."""
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: torch's, one per core); 1 is about as fast for the small "
+        "preset and much faster on a machine that is busy with other work",
+    )
+
+
+def check_threads(threads: int | None) -> None:
+    """``--threads`` below 1 is a usage error, found before anything is loaded."""
+    if threads is not None and threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {threads}")
+
+
 def set_threads(threads: int | None) -> None:
     """Set torch's intra-op CPU threads for this process (the CLI's choice, never on import)."""
     if threads is not None:

@@ -27,10 +27,13 @@ from typing import Any
 from offshift.commands._shared import (
     accept_negative_lists,
     add_shifts_flag,
+    add_threads_flag,
     algo_overrides,
     canonical_command,
+    check_threads,
     format_table,
     parse_key_values,
+    set_threads,
     shifts_arg,
 )
 
@@ -82,6 +85,7 @@ def register(subparsers: Any) -> None:
                    help="record every raw transition (and each episode's reset seed) under OUT/replay/, flushed at "
                         "each checkpoint: the source of replay (medium-replay) datasets; changes no result")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
+    add_threads_flag(p)
     p.add_argument("--eval-every", type=int, default=5000, help="env steps between evaluations (0 = only at the end)")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=5000,
@@ -112,6 +116,7 @@ def build_run(args: argparse.Namespace) -> Any:
     from offshift.trainer import resolve_device
 
     resolve_device(args.device)
+    check_threads(args.threads)
     return OnlineRunConfig(
         algo=args.algo,
         env_id=args.env,
@@ -136,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
     from offshift.online import train_online
 
     run_config = build_run(args)
+    set_threads(args.threads)
     records = train_online(
         run_config,
         args.out,

@@ -15,8 +15,10 @@ from typing import Any
 from offshift.commands._shared import (
     accept_negative_lists,
     add_shifts_flag,
+    add_threads_flag,
     algo_overrides,
     canonical_command,
+    check_threads,
     format_table,
     set_threads,
     shifts_arg,
@@ -47,13 +49,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an algorithm Config field (repeatable)")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        help="torch CPU threads (default: torch's, one per core); 1 is about as fast for the small "
-        "preset and much faster on a machine that is busy with other work",
-    )
+    add_threads_flag(p)
     p.add_argument("--steps", type=int, required=True, help="gradient updates")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=None,
@@ -98,8 +94,7 @@ def build_run(args: argparse.Namespace) -> Any:
     algo = spec(args.algo, kind="offline")  # unknown algorithm -> ConfigError
     shifts = shifts_arg(args) or (0.0,)
     resolve_device(args.device)  # --device cuda without CUDA -> ConfigError before any loading
-    if args.threads is not None and args.threads < 1:
-        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    check_threads(args.threads)
     overrides = algo_overrides(args, {"batch_size": "--batch-size"})  # one batch size: the algorithm config's
     check_overrides(algo, overrides, "--set")
     gamma = _float("--gamma", args.gamma)
