@@ -123,10 +123,9 @@ def quickstart(
 
 
 def run(args: argparse.Namespace) -> int:
-    from offshift.commands._shared import format_table, parse_seeds, parse_shifts, set_threads
+    from offshift.commands._shared import check_threads, format_table, parse_seeds, parse_shifts, set_threads
 
-    if args.threads < 1:
-        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    check_threads(args.threads)
     set_threads(args.threads)
     algos = tuple(a.strip() for a in args.algos.split(",") if a.strip())
     if not algos:
