@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
-from typing import TYPE_CHECKING, overload
+from typing import TYPE_CHECKING, cast, overload
 
 import torch
 from torch import nn
@@ -150,12 +150,36 @@ class VectorizedMLP(nn.Module):
             x = self.activation(layer(x))
         return self.layers[-1](x)
 
+    def at(self, tensors: Sequence[torch.Tensor]) -> VectorizedMLP:
+        """This MLP evaluated at other parameter values: ``tensors`` in ``parameters()`` order
+        (``[w0, b0, w1, b1, ...]``). What :func:`torch.func.grad` differentiates is a function of
+        such tensors, not of the module's own parameters; the result carries exactly the
+        attributes ``offshift.algos.common.mlp_forward`` reads (each layer's ``weight`` and
+        ``bias``, ``activation``, ``members``), so every loss helper runs on it unchanged."""
+        assert len(tensors) == 2 * len(self.layers), (len(tensors), len(self.layers))
+        return cast(VectorizedMLP, _MLPAt(self, tensors))
+
     @torch.no_grad()
     def add_output_bias(self, offset: torch.Tensor | float) -> None:
         """Shift every member's output by ``offset`` (scalar or ``[M]``): an initialisation offset."""
         last = self.layers[-1]
         off = torch.as_tensor(offset, dtype=last.bias.dtype, device=last.bias.device).reshape(-1, 1, 1)
         last.bias.add_(off)
+
+
+class _LayerAt:
+    __slots__ = ("weight", "bias")
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor) -> None:
+        self.weight, self.bias = weight, bias
+
+
+class _MLPAt:
+    """See :meth:`VectorizedMLP.at`: a plain object, so that ``torch.compile`` traces it freely."""
+
+    def __init__(self, mlp: VectorizedMLP, tensors: Sequence[torch.Tensor]) -> None:
+        self.layers = [_LayerAt(tensors[2 * i], tensors[2 * i + 1]) for i in range(len(mlp.layers))]
+        self.activation, self.members = mlp.activation, mlp.members
 
 
 def expand_members(x: torch.Tensor, members: int) -> torch.Tensor:

@@ -168,11 +168,28 @@ def test_float64_agent():
 
 
 @pytest.mark.slow
-def test_compiled_update_matches_eager():
+def test_compiled_update_matches_eager_and_resumes():
+    """compile=True compiles the whole update (Adam steps included): every tensor of the state,
+    networks, targets and both Adam moments, is eager's to float tolerance, the step counts exact;
+    a compiled agent resumed from a checkpoint continues bit for bit."""
     data = random_transitions()
     agents = [bcq.make(tiny_config(bcq, compile=flag), SPACES, members=2, seed=0) for flag in (False, True)]
-    for agent in agents:
-        run_updates(agent, buffer_for(data, [0.0, 1.0], seed=2), 5)
-    pa, pb = network_params(agents[0]), network_params(agents[1])
-    for k in pa:
-        torch.testing.assert_close(pa[k], pb[k], rtol=1e-4, atol=1e-5)
+    buffers = [buffer_for(data, [0.0, 1.0], seed=2) for _ in agents]
+    for agent, buf in zip(agents, buffers, strict=True):
+        run_updates(agent, buf, 5)
+    sa, sb = snapshot(agents[0]), snapshot(agents[1])
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        if k.endswith("/step"):
+            assert torch.equal(sa[k], sb[k]), k
+        else:
+            torch.testing.assert_close(sa[k], sb[k], rtol=1e-4, atol=1e-5, msg=k)
+
+    resumed = bcq.make(tiny_config(bcq, compile=True), SPACES, members=2, seed=99)
+    resumed.load_state_dict(roundtrip(agents[1].state_dict()))
+    buf = buffer_for(data, [0.0, 1.0], seed=0)
+    buf.load_state_dict(buffers[1].state_dict(include_data=False))
+    run_updates(agents[1], buffers[1], 3)
+    run_updates(resumed, buf, 3)
+    sa, sb = snapshot(agents[1]), snapshot(resumed)
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)

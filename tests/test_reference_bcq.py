@@ -285,6 +285,14 @@ def test_update_matches_reference_after_1_and_10_updates():
     assert min(moved) > 1e-4
 
 
+def test_whole_update_path_matches_reference_after_1_and_10_updates():
+    # the path compile=True compiles (update_in_graph: gradients by torch.func, Adam as tensor
+    # ops), run eagerly here in float64 against the same reference, Adam state included
+    agent, ref, pairs = new_pair()
+    agent._in_graph = agent.update_in_graph
+    train_both(agent, ref, 10, check=(1, 10), pairs=pairs)
+
+
 def test_select_action_matches_reference():
     agent, ref, pairs = new_pair()
     train_both(agent, ref, 3)

@@ -22,6 +22,7 @@ so the M copies would compute bitwise the same thing: members share one VAE (mem
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,7 +75,10 @@ class Config:
     latent_clip: float = 0.5
     """Decoder samples z ~ clip(N(0,1), -c, c) (BCQ.py VAE.decode: clamp(-0.5, 0.5))."""
     compile: bool = False
-    """Run the loss helpers through torch.compile (same results as eager to float tolerance)."""
+    """Run the whole update -- VAE, critics, actor, Adam steps and targets, gradients by
+    ``torch.func.grad`` -- as one ``torch.compile`` graph (:meth:`BCQ.update_in_graph`). The same
+    algorithm and state as eager, equal to float tolerance; the first update compiles (tens of
+    seconds). Not in the authors' code: a speed option, off by default."""
 
     def __post_init__(self) -> None:
         for name in ("actor_hidden", "critic_hidden", "vae_hidden"):
@@ -211,10 +215,7 @@ class BCQ:
         self.act_generator = C.seeded_generator(seed, C.STREAM_ACT, device)
         self.num_updates = 0
 
-        self._vae_terms = C.maybe_compile(vae_terms, cfg.compile)
-        self._target = C.maybe_compile(bcq_target, cfg.compile)
-        self._critic_terms = C.maybe_compile(critic_terms, cfg.compile)
-        self._actor_terms = C.maybe_compile(actor_terms, cfg.compile)
+        self._in_graph = C.compile_whole(self.update_in_graph) if cfg.compile else None
 
     # -- training -----------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
@@ -225,38 +226,13 @@ class BCQ:
         eps = C.randn((b, lat), g, obs)
         z_target = C.randn((b, cfg.num_sampled_actions, lat), g, obs).clamp(-cfg.latent_clip, cfg.latent_clip)
         z_actor = C.randn((b, lat), g, obs).clamp(-cfg.latent_clip, cfg.latent_clip)
-
-        # 1. VAE
-        vae_loss, recon_loss, kl_loss = self._vae_terms(
-            self.encoder, self.decoder, obs, actions, eps, max_action=self.max_action,
-            log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max, kl_weight=cfg.kl_weight,
-        )
-        self.vae_optimizer.zero_grad(set_to_none=True)
-        vae_loss.backward()
-        self.vae_optimizer.step()
-
-        # 2. Critics (targets from the VAE just updated, as in the authors' code)
-        with torch.no_grad():
-            target = self._target(
-                self.decoder, self.actor_target, self.critic_target, rewards, next_obs, not_done, z_target,
-                gamma=cfg.gamma, lmbda=cfg.lmbda, phi=cfg.phi, max_action=self.max_action,
-            )
-        critic_loss, q1_data = self._critic_terms(self.critic, obs, actions, target)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.sum().backward()  # members are independent: the sum's gradient is each member's own
-        self.critic_optimizer.step()
-
-        # 3. Perturbation actor (through the critic just updated)
-        actor_loss = self._actor_terms(
-            self.decoder, self.actor, self.critic, obs, z_actor, phi=cfg.phi, max_action=self.max_action
-        )
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.sum().backward()
-        self.actor_optimizer.step()
-
-        # 4. Targets
-        soft_update(self.critic_target, self.critic, cfg.tau)
-        soft_update(self.actor_target, self.actor, cfg.tau)
+        inputs = (obs, actions, rewards, next_obs, not_done, eps, z_target, z_actor)
+        if self._in_graph is not None:
+            adams = tuple(C.adam_tensors(o) for o in (self.vae_optimizer, self.critic_optimizer, self.actor_optimizer))
+            terms = self._in_graph(adams, *inputs)
+        else:
+            terms = self._update_eager(*inputs)
+        vae_loss, recon_loss, kl_loss, critic_loss, q1_data, target, actor_loss = terms
         self.num_updates += 1
 
         shared = lambda t: t.detach().expand(m)  # noqa: E731 -- one VAE for all members
@@ -269,6 +245,95 @@ class BCQ:
             "recon_loss": shared(recon_loss),
             "kl_loss": shared(kl_loss),
         }
+
+    def _vae_terms(self, obs: torch.Tensor, actions: torch.Tensor, eps: torch.Tensor,
+                   vae: Sequence[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Step 1's loss, at the VAE's own parameters or at ``vae`` (encoder's then decoder's)."""
+        cfg, encoder, decoder = self.config, self.encoder, self.decoder
+        if vae is not None:
+            n = 2 * len(encoder.layers)
+            encoder, decoder = encoder.at(vae[:n]), decoder.at(vae[n:])
+        return vae_terms(encoder, decoder, obs, actions, eps, max_action=self.max_action,
+                         log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max, kl_weight=cfg.kl_weight)
+
+    @torch.no_grad()
+    def _target(self, rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor,
+                z_target: torch.Tensor) -> torch.Tensor:
+        """Step 2's TD target, from the VAE just updated (as in the authors' code)."""
+        cfg = self.config
+        return bcq_target(self.decoder, self.actor_target, self.critic_target, rewards, next_obs, not_done, z_target,
+                          gamma=cfg.gamma, lmbda=cfg.lmbda, phi=cfg.phi, max_action=self.max_action)
+
+    def _actor_terms(self, obs: torch.Tensor, z_actor: torch.Tensor,
+                     actor: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
+        """Step 3's loss through the critic just updated, at the actor's parameters or at ``actor``."""
+        net = self.actor if actor is None else self.actor.at(actor)
+        return actor_terms(
+            self.decoder, net, self.critic, obs, z_actor, phi=self.config.phi, max_action=self.max_action
+        )
+
+    def _soft_update_targets(self) -> None:
+        soft_update(self.critic_target, self.critic, self.config.tau)
+        soft_update(self.actor_target, self.actor, self.config.tau)
+
+    def _update_eager(
+        self, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
+        not_done: torch.Tensor, eps: torch.Tensor, z_target: torch.Tensor, z_actor: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
+        """Steps 1-4 with autograd and the torch optimizers."""
+        vae_loss, recon_loss, kl_loss = self._vae_terms(obs, actions, eps)  # 1. VAE
+        self.vae_optimizer.zero_grad(set_to_none=True)
+        vae_loss.backward()
+        self.vae_optimizer.step()
+
+        target = self._target(rewards, next_obs, not_done, z_target)  # 2. critics
+        critic_loss, q1_data = critic_terms(self.critic, obs, actions, target)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.sum().backward()  # members are independent: the sum's gradient is each member's own
+        self.critic_optimizer.step()
+
+        actor_loss = self._actor_terms(obs, z_actor)  # 3. perturbation actor
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.sum().backward()
+        self.actor_optimizer.step()
+
+        self._soft_update_targets()  # 4. targets
+        return vae_loss, recon_loss, kl_loss, critic_loss, q1_data, target, actor_loss
+
+    @torch.no_grad()
+    def update_in_graph(
+        self, adams: Sequence[C.AdamTensors], obs: torch.Tensor, actions: torch.Tensor,
+        rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor, eps: torch.Tensor,
+        z_target: torch.Tensor, z_actor: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
+        """Steps 1-4 as one function of tensors, which ``compile=True`` compiles whole: the
+        losses of :meth:`_update_eager`, their gradients by ``torch.func.grad`` with respect to
+        the parameter tensors ``adams`` holds (VAE, critic, actor: :func:`C.adam_tensors`), each
+        step by :func:`C.adam_step_`. Eager, it computes what :meth:`_update_eager` computes
+        (tests/test_reference_bcq.py); it is the path only ``compile=True`` takes."""
+        vae_adam, critic_adam, actor_adam = adams
+
+        def vae_loss(ps: list[torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+            loss, recon, kl = self._vae_terms(obs, actions, eps, ps)
+            return loss, (loss, recon, kl)
+
+        def critic_loss(ps: list[torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+            loss, q1 = critic_terms(self.critic.at(ps), obs, actions, target)
+            return loss.sum(), (loss, q1)
+
+        def actor_loss(ps: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+            loss = self._actor_terms(obs, z_actor, ps)
+            return loss.sum(), loss
+
+        grads, (vae, recon, kl) = torch.func.grad(vae_loss, has_aux=True)(vae_adam.params)  # 1. VAE
+        C.adam_step_(vae_adam, grads)
+        target = self._target(rewards, next_obs, not_done, z_target)  # 2. critics
+        grads, (critic, q1_data) = torch.func.grad(critic_loss, has_aux=True)(critic_adam.params)
+        C.adam_step_(critic_adam, grads)
+        grads, actor = torch.func.grad(actor_loss, has_aux=True)(actor_adam.params)  # 3. perturbation actor
+        C.adam_step_(actor_adam, grads)
+        self._soft_update_targets()  # 4. targets
+        return vae, recon, kl, critic, q1_data, target, actor
 
     # -- acting -------------------------------------------------------------------------
     @torch.no_grad()

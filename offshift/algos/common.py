@@ -318,6 +318,71 @@ def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(list(params), lr=lr, foreach=True)
 
 
+@dataclasses.dataclass(frozen=True)
+class AdamTensors:
+    """One torch Adam's parameters and state as flat lists, and its hyper-parameters."""
+
+    params: list[torch.Tensor]
+    exp_avgs: list[torch.Tensor]
+    exp_avg_sqs: list[torch.Tensor]
+    steps: list[torch.Tensor]
+    lr: float
+    beta1: float
+    beta2: float
+    eps: float
+
+
+def adam_tensors(optimizer: torch.optim.Adam) -> AdamTensors:
+    """The state :func:`adam_step_` updates in place: ``optimizer``'s own tensors, so that its
+    ``state_dict`` (a checkpoint) is the same whichever path stepped it. A state not made yet is
+    made as torch's Adam makes it at its first step (``torch/optim/adam.py`` ``_init_group``:
+    ``step`` a 0-dim tensor of the default float dtype, both moments zeros like the parameter).
+    Called once per update, outside the compiled graph: loading a checkpoint replaces the tensors."""
+    if len(optimizer.param_groups) != 1:
+        raise ValueError("adam_tensors takes an optimizer of one parameter group")
+    group = optimizer.param_groups[0]
+    plain = dict(weight_decay=0.0, amsgrad=False, maximize=False, capturable=False, differentiable=False)
+    if any(group.get(k) != v for k, v in plain.items()) or group.get("fused"):
+        raise ValueError(f"adam_tensors implements plain Adam ({plain}, not fused); got {group}")
+    params: list[torch.Tensor] = list(group["params"])
+    step_dtype = torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
+    for p in params:
+        st = optimizer.state[p]
+        if not st:
+            st["step"] = torch.tensor(0.0, dtype=step_dtype)
+            st["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+    states = [optimizer.state[p] for p in params]
+    beta1, beta2 = group["betas"]
+    return AdamTensors(params, [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
+                       [st["step"] for st in states], float(group["lr"]), float(beta1), float(beta2),
+                       float(group["eps"]))
+
+
+@torch.no_grad()
+def adam_step_(adam: AdamTensors, grads: Sequence[torch.Tensor]) -> None:
+    """One Adam step in place, the arithmetic of torch's foreach Adam (``torch/optim/adam.py``
+    ``_multi_tensor_adam``, ``capturable=False``) op for op; only its bias corrections come
+    from the step tensor in float64 instead of a Python float, so that no value leaves a
+    ``torch.compile(fullgraph=True)`` graph. Tested against ``torch.optim.Adam``."""
+    torch._foreach_add_(adam.steps, 1)
+    torch._foreach_lerp_(adam.exp_avgs, list(grads), 1 - adam.beta1)
+    torch._foreach_mul_(adam.exp_avg_sqs, adam.beta2)
+    torch._foreach_addcmul_(adam.exp_avg_sqs, list(grads), list(grads), 1 - adam.beta2)
+    for p, m, v, step in zip(adam.params, adam.exp_avgs, adam.exp_avg_sqs, adam.steps, strict=True):
+        t = step.to(torch.float64)
+        step_size = (adam.lr / (1 - adam.beta1 ** t)).to(p.dtype)
+        bias_correction2_sqrt = (1 - adam.beta2 ** t).sqrt().to(p.dtype)
+        p.sub_(step_size * (m / (v.sqrt() / bias_correction2_sqrt + adam.eps)))
+
+
+def compile_whole(fn: F_) -> F_:
+    """``torch.compile`` over a whole update (losses, gradients, optimizer steps, targets):
+    ``fullgraph=True``, so a graph break is an error instead of a silent slow path, and
+    inductor's C++ wrapper, which calls the graph's kernels without a Python line each."""
+    return torch.compile(fn, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})  # type: ignore[return-value]
+
+
 def batch_tensors(
     batch: Batch, dtype: torch.dtype, device: torch.device, members: int, *, action_dtype: torch.dtype | None = None
 ) -> tuple[torch.Tensor, ...]:

@@ -1,0 +1,62 @@
+"""The pieces of the whole-update path (``compile=True``): Adam written as tensor ops, and an MLP
+evaluated at given tensors. The update built from them is checked against the independent BCQ
+reference in tests/test_reference_bcq.py, and compiled against eager in tests/test_bcq.py."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from offshift.algos import common as C
+from offshift.nets import VectorizedMLP, member_generators
+
+
+def _params(dtype: torch.dtype) -> list[torch.nn.Parameter]:
+    g = torch.Generator().manual_seed(0)
+    # odd sizes: a vectorised body and a scalar tail in every foreach kernel
+    return [torch.nn.Parameter(torch.randn(s, generator=g, dtype=dtype)) for s in ((3, 17), (1, 5), (33,))]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_adam_step_is_torch_adam(dtype):
+    ours, theirs = _params(dtype), _params(dtype)
+    opt_ours = C.adam(ours, 3e-3)
+    opt_theirs = C.adam(theirs, 3e-3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(7):
+        grads = [torch.randn(p.shape, generator=g, dtype=dtype) * 10 for p in ours]
+        C.adam_step_(C.adam_tensors(opt_ours), grads)
+        for p, gr in zip(theirs, grads):
+            p.grad = gr.clone()
+        opt_theirs.step()
+    eps = torch.finfo(dtype).eps  # not bitwise: torch's addcdiv_ kernel may fuse its multiply-add
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, b, rtol=4 * eps, atol=eps)
+    # the state is torch's own, key for key: a checkpoint resumes on either path
+    sa, sb = opt_ours.state_dict()["state"], opt_theirs.state_dict()["state"]
+    assert sa.keys() == sb.keys()
+    for i in sa:
+        assert sa[i].keys() == sb[i].keys()
+        assert sa[i]["step"].dtype == sb[i]["step"].dtype and sa[i]["step"] == sb[i]["step"] == 7
+        for k in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(sa[i][k], sb[i][k], rtol=0, atol=0)
+
+
+def test_adam_tensors_refuses_what_it_does_not_implement():
+    p = [torch.nn.Parameter(torch.zeros(3))]
+    for opt in (torch.optim.Adam(p, weight_decay=0.1), torch.optim.Adam(p, amsgrad=True),
+                torch.optim.Adam([{"params": p}, {"params": [torch.nn.Parameter(torch.zeros(2))]}])):
+        with pytest.raises(ValueError, match="adam_tensors"):
+            C.adam_tensors(opt)
+
+
+def test_mlp_at_other_tensors_is_the_mlp_with_those_parameters():
+    a = VectorizedMLP(4, [8, 8], 2, 3, member_generators(0, 3, shared=False))
+    b = VectorizedMLP(4, [8, 8], 2, 3, member_generators(1, 3, shared=False))
+    x = torch.randn(3, 5, 4)
+    at = a.at(list(b.parameters()))
+    assert at.members == 3
+    torch.testing.assert_close(C.mlp_forward(at, x), b(x), rtol=0, atol=0)
+    torch.testing.assert_close(C.mlp_forward(at, x[1:2], members=slice(1, 2)), b(x)[1:2], rtol=0, atol=0)
+    with pytest.raises(AssertionError):
+        a.at(list(b.parameters())[:-1])
