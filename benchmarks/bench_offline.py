@@ -27,6 +27,10 @@ minibatch so that only the update is timed, for offshift and d3rlpy alike):
    pip install tqdm h5py gym click structlog colorama dataclasses-json scikit-learn``
    (d3rlpy 2.8.1 pins gymnasium==1.0.0, which --no-deps skips; its update path does not need it).
    Otherwise that part is skipped with a message.
+7. with ``--compile``, offshift at ``compile=True`` beside each eager row, at M=1 and M=--members,
+   and in the JAX and d3rlpy comparisons: for BCQ the whole update (losses, ``torch.func.grad``,
+   Adam steps, targets) as one inductor graph; for CQL only its loss helpers. The first update's
+   time is printed too: it is the compile (shorter when inductor's on-disk cache is warm).
 
 Every rate is printed with ``os.getloadavg()``: a figure taken at a load above ~1 on this
 two-core machine is a busy-machine figure, not one to quote.
@@ -52,6 +56,7 @@ OBS_DIM, ACT_DIM = 11, 3  # Hopper
 
 # -- timing -------------------------------------------------------------------------------
 CPU_WALL: list[float] = [1.0]  # the last measurement's CPU time / wall time (1.0: the process had its core)
+FIRST_CALL: list[float] = [0.0]  # the last measurement's first call, in seconds (with compile=True: the compile)
 
 
 def rate(step: Callable[[int], Any], seconds: float, warmup: int = 3) -> float:
@@ -60,7 +65,10 @@ def rate(step: Callable[[int], Any], seconds: float, warmup: int = 3) -> float:
     Also leaves the measurement's CPU/wall ratio in ``CPU_WALL[0]``: below ~0.95 the process
     was descheduled (a busy machine), and ``rate / CPU_WALL[0]`` is the rate per CPU-second.
     """
-    for i in range(warmup):
+    t0 = time.perf_counter()
+    step(0)
+    FIRST_CALL[0] = time.perf_counter() - t0
+    for i in range(1, warmup):
         step(i)
     n, start, c0 = 0, time.perf_counter(), time.process_time()
     while True:
@@ -500,9 +508,13 @@ def main(argv: list[str] | None = None) -> None:
             t1, tm = 1000 / r1, 1000 / rm
             print(f"{key:<12} {r1:>10.1f} {rm:>11.1f} {t1:>13.2f} {tm:>10.2f} {mm * t1:>10.2f} "
                   f"{tm / t1:>10.2f} {tm / (mm * t1):>11.2f}   [cpu/wall {c1:.2f}, {cm:.2f}; {load()}]")
-            if args.compile:
-                rc = offshift_rate(algo, preset, 1, args.seconds, compile=True)
-                print(f"{'':<12} compile=True: {rc:.1f} upd/s (M=1), x{rc / r1:.2f} vs eager   [{load()}]")
+            if args.compile:  # BCQ: the whole update as one graph; CQL: its loss helpers
+                for m, eager, eager_cpu in ((1, r1, r1 / c1), (mm, rm, rm / cm)):
+                    rc = ours[f"{key}/compiled/M={m}"] = offshift_rate(algo, preset, m, args.seconds, compile=True)
+                    ours_cpu[f"{key}/compiled/M={m}"] = rc / CPU_WALL[0]
+                    print(f"{'':<12} compile=True M={m}: {rc:7.1f} upd/s, x{rc / eager:.2f} vs eager; per "
+                          f"CPU-second x{rc / CPU_WALL[0] / eager_cpu:.2f}; first update (the compile) "
+                          f"{FIRST_CALL[0]:.1f} s   [cpu/wall {CPU_WALL[0]:.2f}; {load()}]")
 
     print("\nanalytic matmul FLOPs per update (fwd 2mnk, bwd 2x) and offshift's fraction of the 2048^3 peak "
           "(by wall time; and per CPU-second against the per-CPU-second peak, the figure a busy machine keeps):")
@@ -536,6 +548,10 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"  {key:<15} JAX {r:7.1f} upd/s ({100 * f * r / peak:4.1f}% of peak)   offshift {ok:7.1f}   "
                       f"offshift/JAX x{ok / r:.2f}; per CPU-second x{ours_cpu[ok_key] / (r / c):.2f}   "
                       f"[cpu/wall {c:.2f}; {load()}]")
+                ck = f"{algo}/{preset}/compiled/{mtag}"
+                if ck in ours:
+                    print(f"  {'':<15} offshift compile=True {ours[ck]:7.1f}   offshift/JAX x{ours[ck] / r:.2f}; "
+                          f"per CPU-second x{ours_cpu[ck] / (r / c):.2f}")
 
     print()
     if args.skip_d3rlpy:
@@ -554,6 +570,9 @@ def main(argv: list[str] | None = None) -> None:
     for key, r in theirs.items():
         print(f"  {key:<12} d3rlpy {r:7.1f} upd/s   offshift {ours[key]:7.1f} upd/s   speed-up x{ours[key] / r:.2f}"
               f"   [{load()}]")
+        ck = f"{key}/compiled/M=1"
+        if ck in ours:
+            print(f"  {'':<12} offshift compile=True {ours[ck]:7.1f} upd/s   speed-up x{ours[ck] / r:.2f}")
 
 
 if __name__ == "__main__":
