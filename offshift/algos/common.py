@@ -369,10 +369,15 @@ def adam_step_(adam: AdamTensors, grads: Sequence[torch.Tensor]) -> None:
     torch._foreach_lerp_(adam.exp_avgs, list(grads), 1 - adam.beta1)
     torch._foreach_mul_(adam.exp_avg_sqs, adam.beta2)
     torch._foreach_addcmul_(adam.exp_avg_sqs, list(grads), list(grads), 1 - adam.beta2)
-    for p, m, v, step in zip(adam.params, adam.exp_avgs, adam.exp_avg_sqs, adam.steps, strict=True):
-        t = step.to(torch.float64)
-        step_size = (adam.lr / (1 - adam.beta1 ** t)).to(p.dtype)
-        bias_correction2_sqrt = (1 - adam.beta2 ** t).sqrt().to(p.dtype)
+    # beta^step for every parameter at once, as one concatenated buffer: inductor computes a
+    # cat once, where it would inline a scalar pow into every element of every parameter's
+    # loop (a 140k-parameter group: 750 us a step instead of 270, measured on this machine)
+    t = torch.stack(adam.steps).to(torch.float64)
+    powers = torch.cat([adam.beta1 ** t, adam.beta2 ** t])
+    n = len(adam.params)
+    for i, (p, m, v) in enumerate(zip(adam.params, adam.exp_avgs, adam.exp_avg_sqs, strict=True)):
+        step_size = (adam.lr / (1 - powers[i])).to(p.dtype)
+        bias_correction2_sqrt = (1 - powers[n + i]).sqrt().to(p.dtype)
         p.sub_(step_size * (m / (v.sqrt() / bias_correction2_sqrt + adam.eps)))
 
 
