@@ -474,6 +474,10 @@ def main(argv: list[str] | None = None) -> None:
                 rm = offshift_rate(algo, preset, args.members, args.seconds, device=args.device)
                 print(f"{algo}/{preset:<6} {r1:8.1f} upd/s (M=1) {rm:8.1f} upd/s (M={args.members}): "
                       f"t(M)/t(1) = {r1 / rm:.2f}")
+                if args.compile:
+                    rc = offshift_rate(algo, preset, 1, args.seconds, compile=True, device=args.device)
+                    print(f"{'':<12} compile=True M=1: {rc:.1f} upd/s, x{rc / r1:.2f} vs eager "
+                          f"(first update {FIRST_CALL[0]:.1f} s)")
         return
     if args.slices:
         compare_slices([int(k) << 10 for k in args.slices.split(",")], [1, args.members], args.seconds)

@@ -90,3 +90,17 @@ def test_td3_family_updates_on_the_gpu():
         for _ in range(3):
             metrics = agent.update(batch)
         assert all(torch.isfinite(v).all() for v in metrics.values()), kind
+
+
+def test_bcq_whole_update_compiled_on_the_device_matches_eager():
+    """compile=True (the whole update as one graph, Adam as tensor ops whose step counts stay
+    on the CPU as torch's Adam keeps them) runs on the device and agrees with eager there."""
+    data = random_transitions(300, seed=4)
+    agents = [bcq.make(tiny_config(bcq, compile=flag), SPACES, members=2, seed=3, device=DEVICE)
+              for flag in (False, True)]
+    for agent in agents:
+        _updates(agent, _buffer(data, [0.0, 1.0], 5), 16, 4)
+    for net in ("actor", "critic"):
+        eager, compiled = (getattr(a, net).state_dict() for a in agents)
+        for k in eager:
+            torch.testing.assert_close(eager[k], compiled[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
