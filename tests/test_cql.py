@@ -236,6 +236,19 @@ def test_regulariser_and_its_gradient_match_a_plain_per_critic_loop(monkeypatch,
         torch.testing.assert_close(mine, ref, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("members,rows,width,out", [(2, 1984, 64, 1), (6, 256, 256, 1), (3, 7, 5, 1), (2, 9, 4, 3)])
+def test_input_grad_is_the_batched_product_bit_for_bit(dtype, members, rows, width, out):
+    """C.input_grad (critic_terms' backward through a layer) is ``bmm(g, w.mT)`` bit for bit, the
+    one-output case (a broadcast product) included: the fast path changes the time, not a number."""
+    g = torch.Generator().manual_seed(rows)
+    grad_out = torch.randn(members, rows, out, generator=g, dtype=dtype)
+    weight = torch.randn(members, width, out, generator=g, dtype=dtype)
+    mine = C.input_grad(grad_out, weight)
+    assert mine.shape == (members, rows, width)
+    assert torch.equal(mine, torch.bmm(grad_out, weight.mT))
+
+
 def test_one_update_changes_every_parameter_and_metrics_are_finite():
     agent = cql.make(tiny_config(cql, with_lagrange=True), SPACES, members=2, seed=0)
     buf = buffer_for(random_transitions(), [0.0, 3.0])

@@ -315,7 +315,7 @@ def critic_terms(
                 grad_w[i].baddbmm_(x.mT, g)
                 grad_b[i].add_(g.sum(1, keepdim=True))
                 if i > 0:  # through the ReLU: x is its output, positive where it passed
-                    g = torch.ops.aten.threshold_backward(torch.bmm(g, weights[i].mT), x, 0)
+                    g = torch.ops.aten.threshold_backward(C.input_grad(g, weights[i]), x, 0)
         q_all = torch.cat(q_data, dim=2)  # [2, M, B]
         gap = (torch.cat(lse_all, dim=2) - q_all).mean(-1)  # [2, M]
         td = (q_all - target[None]).pow(2).mean(-1)  # [2, M]
