@@ -60,3 +60,31 @@ def test_mlp_at_other_tensors_is_the_mlp_with_those_parameters():
     torch.testing.assert_close(C.mlp_forward(at, x[1:2], members=slice(1, 2)), b(x)[1:2], rtol=0, atol=0)
     with pytest.raises(AssertionError):
         a.at(list(b.parameters())[:-1])
+
+
+def test_compiled_narrow_layer_is_the_plain_product():
+    """Inside a compiled graph a layer with fewer than C.MKL_MIN_COLUMNS outputs runs padded with
+    zero columns (C.affine): its values and the gradients through it are the eager ones to rounding,
+    for every member, including a member slice."""
+    out = 3
+    mlp = VectorizedMLP(4, [8], out, 3, member_generators(0, 3, shared=False))
+    params = [p.detach().clone() for p in mlp.parameters()]
+    x = torch.randn(3, 5, 4, generator=torch.Generator().manual_seed(2))
+
+    def loss(ps, x):
+        at = mlp.at(ps)
+        y = C.mlp_forward(at, x)
+        part = C.mlp_forward(at, x[1:2], members=slice(1, 2))
+        return (y * torch.arange(1.0, 1.0 + y.numel()).view(y.shape)).sum() + part.square().sum(), y
+
+    def both(ps, x):
+        return torch.func.grad(loss, argnums=(0, 1), has_aux=True)(ps, x)
+
+    (g_ps, g_x), y = both(params, x)
+    (c_ps, c_x), cy = torch.compile(both, fullgraph=True, dynamic=False)(params, x)
+    assert cy.shape == y.shape == (3, 5, out)
+    torch.testing.assert_close(cy, y, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(c_x, g_x, rtol=1e-5, atol=1e-6)
+    for c, g, p in zip(c_ps, g_ps, params):
+        assert c.shape == p.shape
+        torch.testing.assert_close(c, g, rtol=1e-5, atol=1e-6)

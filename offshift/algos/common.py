@@ -178,6 +178,25 @@ def make_twin_critic(
     return VectorizedMLP(in_dim, hidden, 1, 2 * members, gens, init=init, init_w=RLKIT_CRITIC_INIT_W)
 
 
+# A batched product with fewer output columns than this runs in a slow fallback of torch's CPU bmm
+# instead of MKL (one thread, this host: [1, 1000, 128] @ [1, 128, N] 299 us at N = 3 and 96 us at
+# N = 16; [6, 1000, 64] @ [6, 64, N] 659 us at N = 1, 234 us at N = 16). Inside a compiled graph
+# (compile=True) :func:`affine` therefore pads such a layer's weights with zero columns to this width
+# and drops the extra outputs: the same values up to rounding. Eager keeps the plain product, whose
+# numbers the committed records hold. BCQ small, whole update compiled, paired in one process:
+# +11-13 % at M = 1, +11-15 % at M = 6 (2026-12-23).
+MKL_MIN_COLUMNS = 16
+
+
+def affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``baddbmm(b, x, w)``: ``[M, R, in] @ [M, in, out] + b``; see :data:`MKL_MIN_COLUMNS`."""
+    out = w.shape[-1]
+    if out < MKL_MIN_COLUMNS and torch.compiler.is_compiling():
+        pad = (0, MKL_MIN_COLUMNS - out)
+        return torch.baddbmm(F.pad(b, pad), x, F.pad(w, pad))[..., :out]
+    return torch.baddbmm(b, x, w)
+
+
 def mlp_forward(
     mlp: VectorizedMLP, x: torch.Tensor, *, detach_params: bool = False, members: slice | None = None
 ) -> torch.Tensor:
@@ -196,7 +215,7 @@ def mlp_forward(
             w, b = w[members], b[members]
         if detach_params:
             w, b = w.detach(), b.detach()
-        x = torch.baddbmm(b, x, w)
+        x = affine(b, x, w)
         if i < n - 1:
             # In place: baddbmm's backward does not need its output, and a fresh [M, R, h]
             # buffer per activation costs more than the ReLU itself on CPU.
