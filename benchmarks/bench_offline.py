@@ -245,7 +245,9 @@ def mlp_macs(sizes: list[int]) -> int:
     return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
 
-def _passes(sizes: list[int], rows: int, *, weight_grads: bool, input_grads: bool, first_input_grad: bool) -> int:
+def mlp_pass_flops(
+    sizes: list[int], rows: int, *, weight_grads: bool, input_grads: bool, first_input_grad: bool
+) -> int:
     """Matmul FLOPs of an MLP on ``rows`` rows: forward 2*rows*MACs; weight gradients as much
     again; input gradients as much again, less the first layer's unless its input needs one."""
     macs, first = mlp_macs(sizes), sizes[0] * sizes[1]
@@ -270,14 +272,15 @@ def cql_update_terms(preset: str, members: int = 1) -> dict[str, float]:
     fwd = dict(weight_grads=False, input_grads=False, first_input_grad=False)
     return {
         # policy at s: forward + weight grads (its input, the state, needs no gradient)
-        "policy at s (fwd+bwd)": m * _passes(actor, b, weight_grads=True, input_grads=False, first_input_grad=False),
-        "policy at s' (fwd)": m * _passes(actor, b, **fwd),
+        "policy at s (fwd+bwd)": m * mlp_pass_flops(actor, b, weight_grads=True, input_grads=False,
+                                                    first_input_grad=False),
+        "policy at s' (fwd)": m * mlp_pass_flops(actor, b, **fwd),
         # min(Q1,Q2)(s, a~) through detached critic weights: forward + input gradients down to a~
-        "twin Q(s, a~) (fwd + dQ/da)": 2 * m * _passes(critic, b, weight_grads=False, input_grads=True,
+        "twin Q(s, a~) (fwd + dQ/da)": 2 * m * mlp_pass_flops(critic, b, weight_grads=False, input_grads=True,
                                                       first_input_grad=True),
-        "target twin Q(s', a') (fwd)": 2 * m * _passes(critic, b, **fwd),
+        "target twin Q(s', a') (fwd)": 2 * m * mlp_pass_flops(critic, b, **fwd),
         # both critics at the data action and 3K sampled actions per state: forward + weight grads
-        f"critic rows 2x{b}x(1+3*{k}) (fwd+bwd)": 2 * m * _passes(critic, b * (1 + 3 * k), weight_grads=True,
+        f"critic rows 2x{b}x(1+3*{k}) (fwd+bwd)": 2 * m * mlp_pass_flops(critic, b * (1 + 3 * k), weight_grads=True,
                                                                   input_grads=False, first_input_grad=False),
     }
 
@@ -300,17 +303,17 @@ def bcq_update_terms(preset: str, members: int = 1) -> dict[str, float]:
     critic = [OBS_DIM + ACT_DIM, *cfg.critic_hidden, 1]
     fwd = dict(weight_grads=False, input_grads=False, first_input_grad=False)
     return {
-        "VAE encoder (fwd+bwd)": _passes(enc, b, weight_grads=True, input_grads=False, first_input_grad=False),
+        "VAE encoder (fwd+bwd)": mlp_pass_flops(enc, b, weight_grads=True, input_grads=False, first_input_grad=False),
         # the decoder's input z depends on the encoder: its first layer needs an input gradient too
-        "VAE decoder (fwd+bwd)": _passes(dec, b, weight_grads=True, input_grads=True, first_input_grad=True),
-        f"target decode {b}x{n} (fwd)": _passes(dec, b * n, **fwd),
-        f"target actor' {b}x{n} (fwd)": m * _passes(actor, b * n, **fwd),
-        f"target twin Q' {b}x{n} (fwd)": 2 * m * _passes(critic, b * n, **fwd),
-        "critic twin Q (fwd+bwd)": 2 * m * _passes(critic, b, weight_grads=True, input_grads=False,
+        "VAE decoder (fwd+bwd)": mlp_pass_flops(dec, b, weight_grads=True, input_grads=True, first_input_grad=True),
+        f"target decode {b}x{n} (fwd)": mlp_pass_flops(dec, b * n, **fwd),
+        f"target actor' {b}x{n} (fwd)": m * mlp_pass_flops(actor, b * n, **fwd),
+        f"target twin Q' {b}x{n} (fwd)": 2 * m * mlp_pass_flops(critic, b * n, **fwd),
+        "critic twin Q (fwd+bwd)": 2 * m * mlp_pass_flops(critic, b, weight_grads=True, input_grads=False,
                                                    first_input_grad=False),
-        "actor decode (fwd)": _passes(dec, b, **fwd),
-        "actor (fwd+bwd)": m * _passes(actor, b, weight_grads=True, input_grads=False, first_input_grad=False),
-        "Q1 at actor's action (fwd + dQ/da)": m * _passes(critic, b, weight_grads=False, input_grads=True,
+        "actor decode (fwd)": mlp_pass_flops(dec, b, **fwd),
+        "actor (fwd+bwd)": m * mlp_pass_flops(actor, b, weight_grads=True, input_grads=False, first_input_grad=False),
+        "Q1 at actor's action (fwd + dQ/da)": m * mlp_pass_flops(critic, b, weight_grads=False, input_grads=True,
                                                          first_input_grad=True),
     }
 

@@ -12,6 +12,12 @@ Measured, in one process so the ratios compare like with like:
 * env-steps/s -- ``collector.collect`` with the agent acting (exploration noise or
   epsilon-greedy, buffer insert included; warm-up excluded), without updates.
 
+* matmul FLOPs -- for the TD3 family, the analytic matmul count of one update (forward 2*m*n*k,
+  weight and input gradients as in ``bench_offline.py``; the actor's part divided by the policy
+  delay), the rate it implies and its fraction of the measured single-thread matmul peak, and the
+  RRS/TD3 ratio of the counts beside the measured one: on a compute-bound core the measured ratio
+  cannot go far below the arithmetic one.
+
 Hopper-v5 serves the TD3 family, MountainCar-v0 DQN and RND. Nothing here is a result to
 quote without the machine it ran on: the script prints it.
 """
@@ -24,6 +30,7 @@ import statistics
 import time
 
 import torch
+from bench_offline import matmul_peak, mlp_pass_flops
 
 from offshift.online import build
 
@@ -42,6 +49,27 @@ CASES = [
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def td3_update_flops(agent) -> float:
+    """Matmul FLOPs of one TD3-family update, averaged over the policy delay (2 per multiply-add;
+    elementwise work, Adam and the target averaging not counted).
+
+    Per update: the target actor(s) at s' and the 2K target critics at (s', a'), forward; the 2K
+    critics at (s, a), forward and weight gradients. Every ``policy_delay``-th update: the actor(s),
+    forward and weight gradients, through the driving pair's Q1 (Bootstrapped: every head's own),
+    forward and the input gradient down to the action."""
+    cfg = agent.config
+    b, heads, k = cfg.batch_size, agent.heads, agent.K
+    actor = [agent.obs_dim, *cfg.hidden, agent.act_dim]
+    critic = [agent.obs_dim + agent.act_dim, *cfg.hidden, 1]
+    fwd = dict(weight_grads=False, input_grads=False, first_input_grad=False)
+    every = (heads * mlp_pass_flops(actor, b, **fwd) + 2 * k * mlp_pass_flops(critic, b, **fwd)
+             + 2 * k * mlp_pass_flops(critic, b, weight_grads=True, input_grads=False, first_input_grad=False))
+    q1s = k if agent.bootstrapped else 1
+    delayed = (heads * mlp_pass_flops(actor, b, weight_grads=True, input_grads=False, first_input_grad=False)
+               + q1s * mlp_pass_flops(critic, b, weight_grads=False, input_grads=True, first_input_grad=True))
+    return every + delayed / cfg.policy_delay
 
 
 def setup(algo: str, env_id: str, overrides: dict, device: str, fill: int):
@@ -105,9 +133,19 @@ def main() -> None:
         s = setups[label]
         sps = 1.0 / time_env_steps(s, args.env_steps)
         print(f"{label:<10} {env:<16} {s.config.batch_size:>5} {1.0 / per_update[label]:>10.1f} {sps:>12.1f}")
+    peak = matmul_peak() if device.type == "cpu" else float("nan")
+    flops = {label: td3_update_flops(setups[label].agent) for label in ("TD3", "RRS K=3", "RRS K=7", "Ensemble",
+                                                                        "Bootstrap")}
+    print(f"matmul FLOPs of one update (analytic, the actor's part over the policy delay), the rate they imply "
+          f"and their fraction of the single-thread matmul peak ({peak / 1e9:.1f} GFLOP/s, 2048^3 into a "
+          f"preallocated output):")
+    for label, f in flops.items():
+        rate = f / per_update[label]
+        print(f"  {label:<10} {f / 1e6:7.1f} MFLOP/update  {rate / 1e9:6.1f} GFLOP/s  {rate / peak:6.1%} of peak")
     r3 = per_update["RRS K=3"] / per_update["TD3"]
     r7 = per_update["RRS K=7"] / per_update["TD3"]
-    print(f"RRS K=3 / TD3 update cost: {r3:.2f}x (goal <= 1.8x)")
+    print(f"RRS K=3 / TD3 update cost: {r3:.2f}x (goal <= 1.8x); their matmul FLOPs: "
+          f"{flops['RRS K=3'] / flops['TD3']:.2f}x")
     print(f"RRS K=7 / TD3 update cost: {r7:.2f}x")
     for label in ("Ensemble", "Bootstrap"):
         print(f"{label} (K=3) / TD3 update cost: {per_update[label] / per_update['TD3']:.2f}x")
