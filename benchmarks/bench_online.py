@@ -2,6 +2,7 @@
 
     python benchmarks/bench_online.py                 # CPU, one thread, the paper's sizes
     python benchmarks/bench_online.py --device cuda --threads 4
+    python benchmarks/bench_online.py --compile       # also TD3 and RRS at compile=True
 
 Measured, in one process so the ratios compare like with like:
 
@@ -110,6 +111,7 @@ def main() -> None:
     p.add_argument("--env-steps", type=int, default=1000, help="timed env steps per algorithm")
     p.add_argument("--fill", type=int, default=5000, help="transitions collected before timing")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes of the evaluation-rate comparison")
+    p.add_argument("--compile", action="store_true", help="also time TD3 and RRS K=3 with compile=True")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -118,9 +120,19 @@ def main() -> None:
           f"| device {device}{' ' + torch.cuda.get_device_name(device) if device.type == 'cuda' else ''} "
           f"| threads {torch.get_num_threads()}")
     setups = {label: setup(algo, env, ov, args.device, args.fill) for label, algo, env, ov in CASES}
+    compiled = {"TD3": "TD3 compiled", "RRS K=3": "RRS compiled"} if args.compile else {}
+    compile_s = {}
+    for label, name in compiled.items():
+        algo, env, ov = next((a, e, o) for lab, a, e, o in CASES if lab == label)
+        s = setups[name] = setup(algo, env, {**ov, "compile": True}, args.device, args.fill)
+        t = time.perf_counter()
+        for _ in range(2):  # the two graphs: with and without the delayed actor step
+            s.agent.update(s.buffer.sample(s.config.batch_size))
+        compile_s[name] = time.perf_counter() - t
 
     # TD3 and the K=3 arms alternate in rounds: the ratios are measured under the same conditions.
     rounds: dict[str, list[float]] = {"TD3": [], "RRS K=3": [], "Ensemble": [], "Bootstrap": []}
+    rounds.update({name: [] for name in compiled.values()})
     for _ in range(3):
         for label in rounds:
             rounds[label].append(time_updates(setups[label], args.updates // 3, device))
@@ -140,8 +152,11 @@ def main() -> None:
           f"and their fraction of the single-thread matmul peak ({peak / 1e9:.1f} GFLOP/s, 2048^3 into a "
           f"preallocated output):")
     for label, f in flops.items():
-        rate = f / per_update[label]
-        print(f"  {label:<10} {f / 1e6:7.1f} MFLOP/update  {rate / 1e9:6.1f} GFLOP/s  {rate / peak:6.1%} of peak")
+        for name in (label, compiled.get(label)):
+            if name is not None:
+                rate = f / per_update[name]
+                print(f"  {name:<12} {f / 1e6:7.1f} MFLOP/update  {rate / 1e9:6.1f} GFLOP/s  "
+                      f"{rate / peak:6.1%} of peak")
     r3 = per_update["RRS K=3"] / per_update["TD3"]
     r7 = per_update["RRS K=7"] / per_update["TD3"]
     print(f"RRS K=3 / TD3 update cost: {r3:.2f}x (goal <= 1.8x); their matmul FLOPs: "
@@ -149,6 +164,13 @@ def main() -> None:
     print(f"RRS K=7 / TD3 update cost: {r7:.2f}x")
     for label in ("Ensemble", "Bootstrap"):
         print(f"{label} (K=3) / TD3 update cost: {per_update[label] / per_update['TD3']:.2f}x")
+    if compiled:
+        for label, name in compiled.items():
+            print(f"{label} compile=True: {1.0 / per_update[name]:.1f} updates/s, "
+                  f"x{per_update[label] / per_update[name]:.2f} eager (alternated; its first two updates, the "
+                  f"compile: {compile_s[name]:.1f} s)")
+        both = per_update["RRS compiled"] / per_update["TD3 compiled"]
+        print(f"RRS K=3 / TD3 update cost, both compiled: {both:.2f}x")
     first, kept, raw, made, mean_len = eval_vs_raw(setups["TD3"], args.eval_episodes)
     print(f"evaluation (Hopper-v5, TD3's greedy policy, {args.eval_episodes} episodes side by side, "
           f"mean length {mean_len:.0f} steps), against {raw:.0f} raw env.step/s (random actions, no policy, "

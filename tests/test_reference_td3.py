@@ -290,8 +290,22 @@ def check(agent, pairs, refs, when, *, critic_grad_scale=1.0):
 @pytest.mark.usefixtures("float64_default")
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_update_matches_td3_multiq_after_1_and_10_updates(name):
+    against_td3_multiq(name, in_graph=False)
+
+
+@pytest.mark.usefixtures("float64_default")
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_whole_update_path_matches_td3_multiq_after_1_and_10_updates(name):
+    # the path compile=True compiles (update_in_graph: gradients by torch.func, Adam as tensor
+    # ops), run eagerly here in float64 against the same reference, Adam state included
+    against_td3_multiq(name, in_graph=True)
+
+
+def against_td3_multiq(name, *, in_graph):
     fields, rew_lst = VARIANTS[name]
     agent = make_agent(fields)
+    if in_graph:
+        agent._in_graph = agent.update_in_graph
     K = agent.K
     assert agent.critic.layers[0].weight.dtype == torch.float64
     assert tuple(agent.reward_shifts) == pytest.approx(rew_lst)
@@ -314,8 +328,11 @@ def test_update_matches_td3_multiq_after_1_and_10_updates(name):
 
 
 @pytest.mark.usefixtures("float64_default")
-def test_bootstrapped_update_matches_masked_heads_after_1_and_10_updates():
+@pytest.mark.parametrize("in_graph", [False, True], ids=["eager", "whole-update-path"])
+def test_bootstrapped_update_matches_masked_heads_after_1_and_10_updates(in_graph):
     agent = make_agent({"variant": "bootstrapped-td3", "num_critics": 3})
+    if in_graph:
+        agent._in_graph = agent.update_in_graph
     K = agent.K
     ref = BootstrappedTD3(agent, **reference_kwargs())
     pairs = mirror(agent, [(h, [k]) for k, h in enumerate(ref.heads)])

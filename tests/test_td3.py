@@ -102,6 +102,7 @@ def test_rrs_shift_grids_match_the_paper():
         (dict(hidden=()), "hidden"),
         (dict(mask_prob=0.0), "mask_prob"),
         (dict(start_steps=-1), "start_steps"),
+        (dict(compile=1), "compile must be a bool"),
     ],
 )
 def test_bad_configs(kw, match):
@@ -331,3 +332,55 @@ def test_export_reads_the_actor_of_the_shared_and_of_the_older_state_layout(tmp_
         for (w, b), layer in zip(layers, a.actor.layers):
             np.testing.assert_array_equal(w, layer.weight[0].detach().numpy())
             np.testing.assert_array_equal(b, layer.bias[0, 0].detach().numpy())
+
+
+def _state(a):
+    """Every tensor of the agent's state: networks, targets, both Adams' moments and steps."""
+    out = {}
+
+    def walk(prefix, v):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                walk(f"{prefix}/{k}", x)
+        elif isinstance(v, torch.Tensor):
+            out[prefix] = v.detach().clone()
+
+    walk("", a.state_dict())
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["td3", "rrs", "bootstrapped-td3"])
+def test_compiled_update_matches_eager_and_resumes(variant):
+    """compile=True compiles the whole update (two graphs: with and without the delayed actor
+    step): metrics and every tensor of the state are eager's to float tolerance, step counts and
+    generators exact, over updates that cross a switch of the driving pair; a compiled agent
+    resumed from a checkpoint continues bit for bit."""
+    eager, compiled = agent(variant, seed=5), agent(variant, seed=5, compile=True)
+    K = eager.K
+    for i in range(7):
+        if i == 4:  # a new driving pair for the last updates (the same draw on both)
+            for a in (eager, compiled):
+                a.end_episode(step=10_000)
+            assert eager.driver == compiled.driver
+        b = batch(K=K, seed=i, masks=eager.bootstrapped)
+        me, mc = eager.update(b), compiled.update(b)
+        assert me.keys() == mc.keys()
+        for k in me:
+            torch.testing.assert_close(mc[k], me[k], rtol=1e-4, atol=1e-5, msg=k)
+    se, sc = _state(eager), _state(compiled)
+    assert se.keys() == sc.keys()
+    for k in se:
+        if k.endswith("/step") or se[k].dtype == torch.uint8 or not se[k].is_floating_point():
+            assert torch.equal(se[k], sc[k]), k
+        else:
+            torch.testing.assert_close(sc[k], se[k], rtol=1e-4, atol=1e-5, msg=k)
+
+    resumed = agent(variant, seed=99, compile=True)
+    resumed.load_state_dict(copy.deepcopy(compiled.state_dict()))
+    for i in range(3):
+        b = batch(K=K, seed=20 + i, masks=eager.bootstrapped)
+        x, y = compiled.update(b), resumed.update(b)
+        assert all(torch.equal(x[k], y[k]) for k in x)
+    sc, sr = _state(compiled), _state(resumed)
+    assert all(torch.equal(sc[k], sr[k]) for k in sc)

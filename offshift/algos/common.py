@@ -198,9 +198,10 @@ def affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 
 def mlp_forward(
-    mlp: VectorizedMLP, x: torch.Tensor, *, detach_params: bool = False, members: slice | None = None
+    mlp: VectorizedMLP, x: torch.Tensor, *, detach_params: bool = False, members: slice | torch.Tensor | None = None
 ) -> torch.Tensor:
-    """``mlp(x)``, optionally with detached parameters and/or a slice of the member axis.
+    """``mlp(x)``, optionally with detached parameters and/or some members (a slice of the member
+    axis, or an index tensor: one compiled graph serves every index).
 
     Detached parameters let a loss take gradients w.r.t. the *input* only (the actor's
     dQ/da) without autograd computing every critic weight gradient that would be thrown away.

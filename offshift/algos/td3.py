@@ -129,6 +129,12 @@ class Config:
     (ensemble-td3, bootstrapped-td3, rrs; the paper: "after each episode with length of 1000 timesteps")."""
     mask_prob: float = 0.5
     """bootstrapped-td3 only: Bernoulli probability of each bootstrap mask entry (Osband et al. 2016: p = 0.5)."""
+    compile: bool = False
+    """Run the whole update -- critics, actor, Adam steps and targets, gradients by
+    ``torch.func.grad`` -- as ``torch.compile`` graphs (:meth:`TD3.update_in_graph`; one with and
+    one without the delayed actor step). The same algorithm and state as eager, equal to float
+    tolerance; the first updates compile (tens of seconds). Not in the authors' code: a speed
+    option, off by default."""
     reward_shift: InitVar[float | None] = None
     """The older spelling of ``shifts=(b,)`` for td3 (not stored: configs and records carry ``shifts``)."""
 
@@ -147,6 +153,8 @@ class Config:
         for name in ("policy_noise", "noise_clip", "exploration_noise", "shift_range"):
             C.check_positive(name, getattr(self, name), allow_zero=True)
         C.check_positive("mask_prob", self.mask_prob)
+        if not isinstance(self.compile, bool):
+            raise C.ConfigError(f"compile must be a bool, got {self.compile!r}")
         C.check_unit("mask_prob", self.mask_prob, closed=True)
         if reward_shift is not None:
             if self.shifts is not None:
@@ -269,6 +277,7 @@ class TD3:
         self.last_switch = 0
         self.driver = self._draw()
         self.last_actor_loss = torch.zeros((), **like)
+        self._in_graph = C.compile_whole(self.update_in_graph) if cfg.compile else None
 
     # The names of the agent's pieces before the shared contract (read by the reference tests).
     noise_gen = property(lambda self: self.generator)
@@ -289,16 +298,20 @@ class TD3:
         return self._squash(C.mlp_forward(actor, obs[None].expand(self.heads, -1, -1)))
 
     @torch.no_grad()
-    def td_target(self, rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor) -> torch.Tensor:
+    def td_target(
+        self, rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor, eps: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """``y[k, i] = r_k[i] + gamma (1 - d[i]) min_j Q'_{j,k}(s'_i, a'_{k,i})`` -> ``[K, B]``.
 
         ``rewards [K, B]``: column k already ``r + b_k``; ``a'`` is the target actor's action
         with clipped smoothing noise (head k's for Bootstrapped TD3, the one actor's otherwise).
+        ``eps``: the standard normal draws of that noise, ``[heads, B, act]`` (None: drawn here).
         """
         cfg, K = self.config, self.K
         next_a = self._pi(self.actor_target, next_obs)  # [heads, B, act]
         if cfg.policy_noise > 0:
-            eps = C.randn(next_a.shape, self.generator, next_a)
+            if eps is None:
+                eps = C.randn(next_a.shape, self.generator, next_a)
             noise = (eps * cfg.policy_noise * self.action_scale).clamp(
                 -cfg.noise_clip * self.action_scale, cfg.noise_clip * self.action_scale
             )
@@ -325,42 +338,103 @@ class TD3:
                 "bootstrapped-td3 needs a buffer with K mask columns"
             masks = batch.masks.to(self.device, self.dtype)  # [B, K]
         self.num_updates += 1
+        actor_step = self.num_updates % cfg.policy_delay == 0
+        if self._in_graph is not None:
+            eps = None  # the smoothing noise, drawn where td_target would draw it
+            if cfg.policy_noise > 0:
+                eps = C.randn((self.heads, obs.shape[0], self.act_dim), self.generator, obs)
+            # the actor's Adam only on its steps: its state is made at its first step, as eager
+            actor_adam = C.adam_tensors(self.actor_optimizer) if actor_step else None
+            adams = (C.adam_tensors(self.critic_optimizer), actor_adam)
+            driver = torch.tensor([self.driver], device=self.device)  # a tensor: one graph for every pair
+            per_pair, q1_mean, target_mean, actor_loss = self._in_graph(
+                adams, obs, actions, rewards, next_obs, not_done, masks, eps, driver)
+            if actor_loss is not None:
+                self.last_actor_loss = actor_loss
+        else:
+            # Critic: every pair k regresses onto its own target y_k (both twins).
+            y = self.td_target(rewards, next_obs, not_done)  # [K, B]
+            per_pair, q = self._critic_loss(self.critic, obs, actions, y, masks)
+            self.critic_optimizer.zero_grad(set_to_none=True)
+            per_pair.sum().backward()
+            self.critic_optimizer.step()
 
-        # Critic: every pair k regresses onto its own target y_k (both twins).
-        y = self.td_target(rewards, next_obs, not_done)  # [K, B]
-        q = C.twin_q(self.critic, obs[None], actions[None].expand(K, -1, -1))  # [2, K, B]
-        td_err = (q - y.unsqueeze(0)).pow(2)  # [2, K, B]
-        per_pair = self._masked_mean(td_err, masks).sum(0)  # [K] = mse(Q1_k) + mse(Q2_k)
-        critic_loss = per_pair.sum()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optimizer.step()
-
-        # Delayed actor and target updates.
-        if self.num_updates % cfg.policy_delay == 0:
-            a = self._pi(self.actor, obs)  # [heads, B, act]
-            x = torch.cat([obs[None].expand(self.heads, -1, -1), a], dim=-1)  # [heads, B, o+a]
-            if self.bootstrapped:
-                # [K, B]: head k's own Q1
-                q_pi = C.mlp_forward(self.critic, x, detach_params=True, members=slice(0, K)).squeeze(-1)
-                actor_loss = -self._masked_mean(q_pi, masks).sum()
-            else:
-                k = self.driver
-                # Q1 of the driving pair
-                actor_loss = -C.mlp_forward(self.critic, x, detach_params=True, members=slice(k, k + 1)).mean()
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_optimizer.step()
-            soft_update(self.critic_target, self.critic, cfg.tau)
-            soft_update(self.actor_target, self.actor, cfg.tau)
-            self.last_actor_loss = actor_loss.detach()
+            # Delayed actor and target updates.
+            if actor_step:
+                actor_loss = self._actor_loss(self.actor, obs, masks, slice(self.driver, self.driver + 1))
+                self.actor_optimizer.zero_grad(set_to_none=True)
+                actor_loss.backward()
+                self.actor_optimizer.step()
+                self._soft_update_targets()
+                self.last_actor_loss = actor_loss.detach()
+            per_pair, q1_mean, target_mean = per_pair.detach(), q[0].detach().mean(-1), y.mean(-1)
 
         return {
-            "critic_loss": per_pair.detach(),  # [K]
+            "critic_loss": per_pair,  # [K]
             "actor_loss": self.last_actor_loss,
-            "q_mean": q[0].detach().mean(-1),  # [K] mean Q1 per pair
-            "target_mean": y.mean(-1),  # [K]
+            "q_mean": q1_mean,  # [K] mean Q1 per pair
+            "target_mean": target_mean,  # [K]
         }
+
+    def _critic_loss(
+        self, critic: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, y: torch.Tensor,
+        masks: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(per_pair [K], q [2, K, B])``: each pair's mse(Q1_k, y_k) + mse(Q2_k, y_k), at ``critic``."""
+        q = C.twin_q(critic, obs[None], actions[None].expand(self.K, -1, -1))  # [2, K, B]
+        td_err = (q - y.unsqueeze(0)).pow(2)  # [2, K, B]
+        return self._masked_mean(td_err, masks).sum(0), q  # [K] = mse(Q1_k) + mse(Q2_k)
+
+    def _actor_loss(
+        self, actor: VectorizedMLP, obs: torch.Tensor, masks: torch.Tensor | None, driver: slice | torch.Tensor,
+    ) -> torch.Tensor:
+        """The actor loss at ``actor``: -mean Q1 of the driving pair (``driver``: its member index,
+        a slice or a one-element tensor); Bootstrapped: each head's own Q1, masked, summed."""
+        a = self._pi(actor, obs)  # [heads, B, act]
+        x = torch.cat([obs[None].expand(self.heads, -1, -1), a], dim=-1)  # [heads, B, o+a]
+        if self.bootstrapped:
+            # [K, B]: head k's own Q1
+            q_pi = C.mlp_forward(self.critic, x, detach_params=True, members=slice(0, self.K)).squeeze(-1)
+            return -self._masked_mean(q_pi, masks).sum()
+        # Q1 of the driving pair
+        return -C.mlp_forward(self.critic, x, detach_params=True, members=driver).mean()
+
+    def _soft_update_targets(self) -> None:
+        soft_update(self.critic_target, self.critic, self.config.tau)
+        soft_update(self.actor_target, self.actor, self.config.tau)
+
+    @torch.no_grad()
+    def update_in_graph(
+        self, adams: tuple[C.AdamTensors, C.AdamTensors | None], obs: torch.Tensor, actions: torch.Tensor,
+        rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor, masks: torch.Tensor | None,
+        eps: torch.Tensor | None, driver: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The update as one function of tensors, which ``compile=True`` compiles whole: the
+        losses of the eager path (:meth:`_critic_loss`, :meth:`_actor_loss`), their gradients by
+        ``torch.func.grad`` with respect to the parameter tensors ``adams`` holds (critic; actor
+        on the delayed steps, else None), each step by :func:`C.adam_step_`, then the targets.
+        ``eps``: the smoothing noise's normal draws; ``driver [1]``: the driving pair. Returns
+        ``(per_pair [K], mean Q1 [K], mean target [K], actor loss or None)``. Eager, it computes
+        what the eager path computes (tests/test_reference_td3.py)."""
+        critic_adam, actor_adam = adams
+        y = self.td_target(rewards, next_obs, not_done, eps)  # [K, B]
+
+        def critic_loss(ps: list[torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+            per_pair, q = self._critic_loss(self.critic.at(ps), obs, actions, y, masks)
+            return per_pair.sum(), (per_pair, q)
+
+        grads, (per_pair, q) = torch.func.grad(critic_loss, has_aux=True)(critic_adam.params)
+        C.adam_step_(critic_adam, grads)
+        actor_loss = None
+        if actor_adam is not None:
+            def loss(ps: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+                out = self._actor_loss(self.actor.at(ps), obs, masks, driver)
+                return out, out
+
+            grads, actor_loss = torch.func.grad(loss, has_aux=True)(actor_adam.params)
+            C.adam_step_(actor_adam, grads)
+            self._soft_update_targets()
+        return per_pair, q[0].mean(-1), y.mean(-1), actor_loss
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, *, explore: bool = False) -> torch.Tensor:
