@@ -12,4 +12,4 @@ PY
 python -m pytest -q -m gpu tests/test_gpu.py
 python -m pytest -q tests/test_cli_train.py -k device
 python benchmarks/bench_offline.py --device cuda --seconds 3 --compile
-python benchmarks/bench_online.py --device cuda --threads 4
+python benchmarks/bench_online.py --device cuda --threads 4 --compile

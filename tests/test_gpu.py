@@ -104,3 +104,24 @@ def test_bcq_whole_update_compiled_on_the_device_matches_eager():
         eager, compiled = (getattr(a, net).state_dict() for a in agents)
         for k in eager:
             torch.testing.assert_close(eager[k], compiled[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
+
+
+def test_td3_whole_update_compiled_on_the_device_matches_eager():
+    """TD3-family compile=True (two graphs, the driving pair a device tensor) runs on the device and
+    agrees with eager there, networks and targets."""
+    spaces = Spaces(obs_shape=(5,), discrete=False, action_dim=2, action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    g = torch.Generator().manual_seed(0)
+    batches = [Batch(observations=torch.randn(16, 5, generator=g), actions=torch.rand(16, 2, generator=g) * 2 - 1,
+                     rewards=torch.randn(16, 3, generator=g), next_observations=torch.randn(16, 5, generator=g),
+                     terminations=torch.zeros(16)) for _ in range(4)]
+    agents = []
+    for flag in (False, True):
+        cfg = make_config(spec("rrs", kind="online"), "small", {"batch_size": 16, "compile": flag, "hidden": (32, 32)})
+        agent = td3.make(cfg, spaces, seed=0, device=DEVICE)
+        for b in batches:
+            agent.update(b)
+        agents.append(agent)
+    for net in ("actor", "critic", "actor_target", "critic_target"):
+        eager, compiled = (getattr(a, net).state_dict() for a in agents)
+        for k in eager:
+            torch.testing.assert_close(eager[k], compiled[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
