@@ -35,7 +35,9 @@ uniformly after each episode with length of 1000 timesteps").
 Cost: an RRS update does K times the critic work of a TD3 update (the actor part is the
 same). Where the update is compute-bound (one CPU thread) that shows: RRS K=3 measured
 ~2x a TD3 update on a shared 2-core machine (benchmarks/bench_online.py); the <= 1.3x
-aim needs a latency-bound setting (a GPU at batch 256), not measured here.
+aim needs a latency-bound setting (a GPU at batch 256), not measured here. ``compile=True``
+runs the whole update as compiled graphs (:meth:`TD3.update_in_graph`): TD3 1.25-1.4x and RRS
+K=3 1.15-1.3x its eager rate on one CPU thread (``bench_online.py --compile``).
 
 Evaluation (``act`` without ``explore``): the actor's deterministic action; for
 Bootstrapped TD3, among the K heads' actions the one with the highest mean Q1 over the K
