@@ -227,10 +227,10 @@ def mlp_forward(
 def input_grad(grad_out: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """``grad_out [M, R, out] @ weight[M, in, out].mT``: a layer's gradient with respect to its input.
 
-    A one-output layer (every critic's last) makes this a rank-1 outer product, which MKL's
-    batched gemm runs about 10x slower than the broadcast product (1984 rows x 64, M = 2:
-    335 against 30 us); with a single term per element the two are the same numbers bit for bit
-    (``tests/test_cql.py``)."""
+    A one-output layer (every critic's last) makes this a rank-1 outer product, which torch's CPU
+    bmm runs in its slow small-N fallback (see :data:`MKL_MIN_COLUMNS`), about 10x slower than the
+    broadcast product (1984 rows x 64, M = 2: 335 against 30 us); with a single term per element
+    the two are the same numbers bit for bit (``tests/test_cql.py``)."""
     if weight.shape[-1] == 1:
         return grad_out * weight.mT
     return torch.bmm(grad_out, weight.mT)

@@ -155,9 +155,9 @@ class Config:
         for name in ("policy_noise", "noise_clip", "exploration_noise", "shift_range"):
             C.check_positive(name, getattr(self, name), allow_zero=True)
         C.check_positive("mask_prob", self.mask_prob)
+        C.check_unit("mask_prob", self.mask_prob, closed=True)
         if not isinstance(self.compile, bool):
             raise C.ConfigError(f"compile must be a bool, got {self.compile!r}")
-        C.check_unit("mask_prob", self.mask_prob, closed=True)
         if reward_shift is not None:
             if self.shifts is not None:
                 raise C.ConfigError("give shifts (reward_shift is its older spelling), not both")
