@@ -2,7 +2,7 @@
 
     python benchmarks/bench_online.py                 # CPU, one thread, the paper's sizes
     python benchmarks/bench_online.py --device cuda --threads 4
-    python benchmarks/bench_online.py --compile       # also TD3 and RRS at compile=True
+    python benchmarks/bench_online.py --compile       # also TD3, RRS, DQN and RND at compile=True
 
 Measured, in one process so the ratios compare like with like:
 
@@ -111,7 +111,7 @@ def main() -> None:
     p.add_argument("--env-steps", type=int, default=1000, help="timed env steps per algorithm")
     p.add_argument("--fill", type=int, default=5000, help="transitions collected before timing")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes of the evaluation-rate comparison")
-    p.add_argument("--compile", action="store_true", help="also time TD3 and RRS K=3 with compile=True")
+    p.add_argument("--compile", action="store_true", help="also time TD3, RRS K=3, DQN and RND with compile=True")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -120,24 +120,27 @@ def main() -> None:
           f"| device {device}{' ' + torch.cuda.get_device_name(device) if device.type == 'cuda' else ''} "
           f"| threads {torch.get_num_threads()}")
     setups = {label: setup(algo, env, ov, args.device, args.fill) for label, algo, env, ov in CASES}
-    compiled = {"TD3": "TD3 compiled", "RRS K=3": "RRS compiled"} if args.compile else {}
+    compiled = ({"TD3": "TD3 compiled", "RRS K=3": "RRS compiled", "DQN": "DQN compiled", "RND": "RND compiled"}
+                if args.compile else {})
     compile_s = {}
     for label, name in compiled.items():
         algo, env, ov = next((a, e, o) for lab, a, e, o in CASES if lab == label)
         s = setups[name] = setup(algo, env, {**ov, "compile": True}, args.device, args.fill)
         t = time.perf_counter()
-        for _ in range(2):  # the two graphs: with and without the delayed actor step
+        for _ in range(2):  # its graphs (TD3: with and without the delayed actor step)
             s.agent.update(s.buffer.sample(s.config.batch_size))
         compile_s[name] = time.perf_counter() - t
 
     # TD3 and the K=3 arms alternate in rounds: the ratios are measured under the same conditions.
     rounds: dict[str, list[float]] = {"TD3": [], "RRS K=3": [], "Ensemble": [], "Bootstrap": []}
-    rounds.update({name: [] for name in compiled.values()})
+    for label, name in compiled.items():  # each compiled arm alternates with its eager one
+        rounds.setdefault(label, [])
+        rounds[name] = []
     for _ in range(3):
         for label in rounds:
             rounds[label].append(time_updates(setups[label], args.updates // 3, device))
     per_update = {label: statistics.median(v) for label, v in rounds.items()}
-    for label in ("RRS K=7", "DQN", "RND"):  # measured alone
+    for label in (x for x in ("RRS K=7", "DQN", "RND") if x not in rounds):  # measured alone
         per_update[label] = time_updates(setups[label], args.updates, device)
 
     print(f"{'algorithm':<10} {'env':<16} {'batch':>5} {'updates/s':>10} {'env-steps/s':>12}")

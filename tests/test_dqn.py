@@ -70,6 +70,7 @@ def test_epsilon_schedules():
         (dict(tau=0.0), "tau"),
         (dict(hidden=(0,)), "hidden"),
         (dict(eps_start=1.5), "eps_start"),
+        (dict(compile="yes"), "compile must be a bool"),
     ],
 )
 def test_bad_configs(kw, match):
@@ -265,3 +266,52 @@ def test_init_offsets():
     obs = torch.randn(1, 5, 4)
     torch.testing.assert_close(b.q(obs) - a.q(obs), torch.full((1, 5, 3), -4.0))
     torch.testing.assert_close(b.q_target(obs), b.q(obs))
+
+
+def _state(a):
+    """Every tensor of the agent's state: networks, targets, Adam moments and steps, RND gradients."""
+    out = {}
+
+    def walk(prefix, v):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                walk(f"{prefix}/{k}", x)
+        elif isinstance(v, (list, tuple)):
+            for i, x in enumerate(v):
+                walk(f"{prefix}/{i}", x)
+        elif isinstance(v, torch.Tensor):
+            out[prefix] = v.detach().clone()
+
+    walk("", a.state_dict())
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,kw", [("dqn", dict(target_update_period=3)), ("rnd", dict(rnd_bonus_timing="sample"))])
+def test_compiled_update_matches_eager_and_resumes(name, kw):
+    """compile=True compiles the Q-learning step (with and without the target update): metrics and
+    every state tensor are eager's to float tolerance, step counts exact; a compiled agent resumed
+    from a checkpoint continues bit for bit."""
+    eager, compiled = agent(name, seed=5, **kw), agent(name, seed=5, compile=True, **kw)
+    for i in range(7):
+        b = batch(seed=i)
+        me, mc = eager.update(b), compiled.update(b)
+        assert me.keys() == mc.keys()
+        for k in me:
+            torch.testing.assert_close(mc[k], me[k], rtol=1e-4, atol=1e-5, msg=k)
+    se, sc = _state(eager), _state(compiled)
+    assert se.keys() == sc.keys()
+    for k in se:
+        if k.endswith("/step") or not se[k].is_floating_point():
+            assert torch.equal(se[k], sc[k]), k
+        else:
+            torch.testing.assert_close(sc[k], se[k], rtol=1e-4, atol=1e-5, msg=k)
+
+    resumed = agent(name, seed=99, compile=True, **kw)
+    resumed.load_state_dict(copy.deepcopy(compiled.state_dict()))
+    for i in range(3):
+        b = batch(seed=20 + i)
+        x, y = compiled.update(b), resumed.update(b)
+        assert all(torch.equal(x[k], y[k]) for k in x)
+    sc, sr = _state(compiled), _state(resumed)
+    assert all(torch.equal(sc[k], sr[k]) for k in sc)

@@ -162,7 +162,28 @@ def minibatch(step: int, g: torch.Generator, agent, ref, *, shift: float):
     ids=["dqn-0.5", "rnd-release", "rnd-corrected", "rnd-sample-next", "rnd-insert-next"],
 )
 def test_updates_match_the_release_structure(name, kw):
+    against_release(name, kw, in_graph=False)
+
+
+@pytest.mark.parametrize(
+    "name,kw",
+    [
+        ("dqn", dict(shift=-0.5)),
+        ("rnd", dict(shift=-1.0)),
+        ("rnd", dict(rnd_bonus_timing="sample", rnd_input="next", rnd_optimizer="corrected")),
+    ],
+    ids=["dqn-0.5", "rnd-release", "rnd-sample-next"],
+)
+def test_whole_update_path_matches_the_release_structure(name, kw):
+    # the Q-learning step compile=True compiles (update_in_graph: the gradient by torch.func, Adam
+    # as tensor ops), run eagerly here against the same reference
+    against_release(name, kw, in_graph=True)
+
+
+def against_release(name, kw, *, in_graph):
     agent, ref = make_pair(name, **kw)
+    if in_graph:
+        agent._in_graph = agent.update_in_graph
     g = torch.Generator().manual_seed(11)
     shift = kw.get("shift", 0.0)
     for step in range(10):

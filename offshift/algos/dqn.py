@@ -147,6 +147,12 @@ class Config:
     backward(); step(), no zero_grad); corrected: zeroed before every step."""
     minigrid_obs: str = "raw"
     """MiniGrid observation: raw flattened image (dqn_rnd.py: obs['image'].flatten()) or scaled (offshift.envs)."""
+    compile: bool = False
+    """Run the Q-learning step -- TD target, loss, its gradient by ``torch.func.grad``, the Adam
+    step and the target update -- as ``torch.compile`` graphs (:meth:`DQN.update_in_graph`); the
+    RND predictor's step stays eager. The same algorithm and state as eager, equal to float
+    tolerance; the first updates compile (seconds). Not in the authors' code: a speed option, off
+    by default."""
 
     def __post_init__(self) -> None:
         C.check_hidden("hidden", self.hidden)
@@ -171,6 +177,8 @@ class Config:
         ):
             raise C.ConfigError(f"shifts must be a non-empty tuple of finite numbers, got {self.shifts!r}")
         object.__setattr__(self, "shifts", tuple(float(b) for b in self.shifts))
+        if not isinstance(self.compile, bool):
+            raise C.ConfigError(f"compile must be a bool, got {self.compile!r}")
 
     @property
     def reward_shifts(self) -> tuple[float, ...]:
@@ -266,6 +274,7 @@ class DQN:
         self.generator = C.seeded_generator(seed, C.STREAM_UPDATE, device)  # epsilon-greedy exploration
         self.num_updates = 0
         self.epsilon = cfg.epsilon(0)
+        self._in_graph = C.compile_whole(self.update_in_graph) if cfg.compile else None
 
     @property
     def dtype(self) -> torch.dtype:
@@ -332,17 +341,20 @@ class DQN:
                 bonus = batch_bonus  # else the bonus is already in the stored rewards
             rnd_loss = err.sum()  # RND.py get_reward: pow(2).sum() over rows and outputs
 
-        y = self.td_target(rewards, next_obs, not_done, bonus)  # [M, B]
-        index = actions.reshape(1, -1, 1).expand(M, -1, 1)  # [M, B, 1]
-        q = C.mlp_forward(self.q, obs[None].expand(M, -1, -1)).gather(-1, index).squeeze(-1)  # [M, B]
-        if cfg.loss == "huber":
-            per_member = F.smooth_l1_loss(q, y, reduction="none").mean(-1)  # [M]
+        self.num_updates += 1
+        target_step = self.num_updates % cfg.target_update_period == 0
+        if self._in_graph is not None:
+            per_member, q_mean, target_mean = self._in_graph(
+                C.adam_tensors(self.q_optimizer), obs, actions, rewards, next_obs, not_done, bonus, target_step)
         else:
-            per_member = (q - y).pow(2).mean(-1)  # [M]
-        loss = per_member.sum()
-        self.q_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.q_optimizer.step()
+            y = self.td_target(rewards, next_obs, not_done, bonus)  # [M, B]
+            per_member, q = self._q_loss(self.q, obs, actions, y)
+            self.q_optimizer.zero_grad(set_to_none=True)
+            per_member.sum().backward()
+            self.q_optimizer.step()
+            if target_step:
+                soft_update(self.q_target, self.q, cfg.tau)
+            per_member, q_mean, target_mean = per_member.detach(), q.detach().mean(-1), y.mean(-1)
 
         if rnd_loss is not None:
             if cfg.rnd_optimizer == "corrected":
@@ -352,11 +364,41 @@ class DQN:
             self.predictor_optimizer.step()
             metrics["rnd_loss"] = rnd_loss.detach() / obs.shape[0]  # per row
 
-        self.num_updates += 1
-        if self.num_updates % cfg.target_update_period == 0:
-            soft_update(self.q_target, self.q, cfg.tau)
-        metrics.update({"critic_loss": per_member.detach(), "q_mean": q.detach().mean(-1), "target_mean": y.mean(-1)})
+        metrics.update({"critic_loss": per_member, "q_mean": q_mean, "target_mean": target_mean})
         return metrics
+
+    def _q_loss(
+        self, q_net: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, y: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(per_member [M], q [M, B])``: the TD loss of Q(s, a) against ``y``, at ``q_net``."""
+        M = self.members
+        index = actions.reshape(1, -1, 1).expand(M, -1, 1)  # [M, B, 1]
+        q = C.mlp_forward(q_net, obs[None].expand(M, -1, -1)).gather(-1, index).squeeze(-1)  # [M, B]
+        if self.config.loss == "huber":
+            return F.smooth_l1_loss(q, y, reduction="none").mean(-1), q  # [M]
+        return (q - y).pow(2).mean(-1), q  # [M]
+
+    @torch.no_grad()
+    def update_in_graph(
+        self, adam: C.AdamTensors, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor,
+        next_obs: torch.Tensor, not_done: torch.Tensor, bonus: torch.Tensor | None, target_step: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The Q-learning step as one function of tensors, which ``compile=True`` compiles whole:
+        the eager path's TD target and loss (:meth:`_q_loss`), its gradient by ``torch.func.grad``
+        with respect to the Q-network's tensors in ``adam``, the step by :func:`C.adam_step_`, and
+        on target steps the Polyak update. Returns ``(per_member [M], mean Q [M], mean target
+        [M])``. Eager, it computes what the eager path computes (tests/test_reference_dqn.py)."""
+        y = self.td_target(rewards, next_obs, not_done, bonus)  # [M, B]
+
+        def loss(ps: list[torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+            per_member, q = self._q_loss(self.q.at(ps), obs, actions, y)
+            return per_member.sum(), (per_member, q)
+
+        grads, (per_member, q) = torch.func.grad(loss, has_aux=True)(adam.params)
+        C.adam_step_(adam, grads)
+        if target_step:
+            soft_update(self.q_target, self.q, self.config.tau)
+        return per_member, q.mean(-1), y.mean(-1)
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, *, explore: bool = False) -> torch.Tensor:
