@@ -14,7 +14,7 @@ import os
 import pytest
 import torch
 
-from offshift.algos import bcq, cql, iql, td3
+from offshift.algos import bcq, cql, dqn, iql, td3
 from offshift.algos.registry import Spaces, make_config, spec
 from offshift.buffer import Batch, Buffer, reward_columns
 
@@ -122,6 +122,26 @@ def test_td3_whole_update_compiled_on_the_device_matches_eager():
             agent.update(b)
         agents.append(agent)
     for net in ("actor", "critic", "actor_target", "critic_target"):
+        eager, compiled = (getattr(a, net).state_dict() for a in agents)
+        for k in eager:
+            torch.testing.assert_close(eager[k], compiled[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
+
+
+def test_dqn_q_step_compiled_on_the_device_matches_eager():
+    """DQN compile=True (the Q-learning step as a graph) runs on the device and agrees with eager."""
+    spaces = Spaces(obs_shape=(4,), discrete=True, action_dim=3)
+    g = torch.Generator().manual_seed(0)
+    batches = [Batch(observations=torch.randn(32, 4, generator=g), actions=torch.randint(0, 3, (32,), generator=g),
+                     rewards=torch.randn(32, 1, generator=g), next_observations=torch.randn(32, 4, generator=g),
+                     terminations=torch.zeros(32)) for _ in range(4)]
+    agents = []
+    for flag in (False, True):
+        agent = dqn.make(make_config(spec("dqn", kind="online"), "paper", {"compile": flag}), spaces, seed=0,
+                         device=DEVICE)
+        for b in batches:
+            agent.update(b)
+        agents.append(agent)
+    for net in ("q", "q_target"):
         eager, compiled = (getattr(a, net).state_dict() for a in agents)
         for k in eager:
             torch.testing.assert_close(eager[k], compiled[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
