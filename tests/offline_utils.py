@@ -80,6 +80,26 @@ def snapshot(agent: Any) -> dict[str, torch.Tensor]:
     return out
 
 
+def assert_states_close(eager: Any, compiled: Any, *, rtol: float = 1e-4, atol: float = 1e-5) -> None:
+    """Two agents' states hold the same tensors: step counts and integer state (generators) equal,
+    the rest to float tolerance (a compiled path against eager)."""
+    sa, sb = snapshot(eager), snapshot(compiled)
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        if k.endswith("/step") or not sa[k].is_floating_point():
+            assert torch.equal(sa[k], sb[k]), k
+        else:
+            torch.testing.assert_close(sb[k], sa[k], rtol=rtol, atol=atol, msg=k)
+
+
+def assert_states_equal(a: Any, b: Any) -> None:
+    """Two agents' states, tensor for tensor, bit for bit."""
+    sa, sb = snapshot(a), snapshot(b)
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+
+
 def network_params(agent: Any) -> dict[str, torch.Tensor]:
     return {k: v for k, v in snapshot(agent).items() if k.startswith("/modules/") or k.startswith("/log_alpha")}
 

@@ -13,6 +13,8 @@ from offshift.algos.registry import Spaces, make_config
 from offshift.buffer import Batch
 from offshift.errors import ConfigError
 
+from offline_utils import assert_states_close, assert_states_equal
+
 SPACES = Spaces(obs_shape=(4,), discrete=True, action_dim=3)
 SMALL_RND = dict(rnd_hidden=(32, 32, 32), rnd_out=16)
 
@@ -268,23 +270,6 @@ def test_init_offsets():
     torch.testing.assert_close(b.q_target(obs), b.q(obs))
 
 
-def _state(a):
-    """Every tensor of the agent's state: networks, targets, Adam moments and steps, RND gradients."""
-    out = {}
-
-    def walk(prefix, v):
-        if isinstance(v, dict):
-            for k, x in v.items():
-                walk(f"{prefix}/{k}", x)
-        elif isinstance(v, (list, tuple)):
-            for i, x in enumerate(v):
-                walk(f"{prefix}/{i}", x)
-        elif isinstance(v, torch.Tensor):
-            out[prefix] = v.detach().clone()
-
-    walk("", a.state_dict())
-    return out
-
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name,kw", [("dqn", dict(target_update_period=3)), ("rnd", dict(rnd_bonus_timing="sample"))])
@@ -299,13 +284,7 @@ def test_compiled_update_matches_eager_and_resumes(name, kw):
         assert me.keys() == mc.keys()
         for k in me:
             torch.testing.assert_close(mc[k], me[k], rtol=1e-4, atol=1e-5, msg=k)
-    se, sc = _state(eager), _state(compiled)
-    assert se.keys() == sc.keys()
-    for k in se:
-        if k.endswith("/step") or not se[k].is_floating_point():
-            assert torch.equal(se[k], sc[k]), k
-        else:
-            torch.testing.assert_close(sc[k], se[k], rtol=1e-4, atol=1e-5, msg=k)
+    assert_states_close(eager, compiled)
 
     resumed = agent(name, seed=99, compile=True, **kw)
     resumed.load_state_dict(copy.deepcopy(compiled.state_dict()))
@@ -313,5 +292,4 @@ def test_compiled_update_matches_eager_and_resumes(name, kw):
         b = batch(seed=20 + i)
         x, y = compiled.update(b), resumed.update(b)
         assert all(torch.equal(x[k], y[k]) for k in x)
-    sc, sr = _state(compiled), _state(resumed)
-    assert all(torch.equal(sc[k], sr[k]) for k in sc)
+    assert_states_equal(compiled, resumed)

@@ -14,6 +14,8 @@ from offshift.algos.registry import Spaces, make_config
 from offshift.buffer import Batch
 from offshift.errors import ConfigError
 
+from offline_utils import assert_states_close, assert_states_equal
+
 SPACES = Spaces(obs_shape=(5,), discrete=False, action_dim=2, action_low=(-1.0, -2.0), action_high=(1.0, 2.0))
 SMALL = dict(hidden=(16, 16))
 
@@ -334,20 +336,6 @@ def test_export_reads_the_actor_of_the_shared_and_of_the_older_state_layout(tmp_
             np.testing.assert_array_equal(b, layer.bias[0, 0].detach().numpy())
 
 
-def _state(a):
-    """Every tensor of the agent's state: networks, targets, both Adams' moments and steps."""
-    out = {}
-
-    def walk(prefix, v):
-        if isinstance(v, dict):
-            for k, x in v.items():
-                walk(f"{prefix}/{k}", x)
-        elif isinstance(v, torch.Tensor):
-            out[prefix] = v.detach().clone()
-
-    walk("", a.state_dict())
-    return out
-
 
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["td3", "rrs", "bootstrapped-td3"])
@@ -368,13 +356,7 @@ def test_compiled_update_matches_eager_and_resumes(variant):
         assert me.keys() == mc.keys()
         for k in me:
             torch.testing.assert_close(mc[k], me[k], rtol=1e-4, atol=1e-5, msg=k)
-    se, sc = _state(eager), _state(compiled)
-    assert se.keys() == sc.keys()
-    for k in se:
-        if k.endswith("/step") or se[k].dtype == torch.uint8 or not se[k].is_floating_point():
-            assert torch.equal(se[k], sc[k]), k
-        else:
-            torch.testing.assert_close(sc[k], se[k], rtol=1e-4, atol=1e-5, msg=k)
+    assert_states_close(eager, compiled)
 
     resumed = agent(variant, seed=99, compile=True)
     resumed.load_state_dict(copy.deepcopy(compiled.state_dict()))
@@ -382,5 +364,4 @@ def test_compiled_update_matches_eager_and_resumes(variant):
         b = batch(K=K, seed=20 + i, masks=eager.bootstrapped)
         x, y = compiled.update(b), resumed.update(b)
         assert all(torch.equal(x[k], y[k]) for k in x)
-    sc, sr = _state(compiled), _state(resumed)
-    assert all(torch.equal(sc[k], sr[k]) for k in sc)
+    assert_states_equal(compiled, resumed)
