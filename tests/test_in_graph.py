@@ -88,3 +88,22 @@ def test_compiled_narrow_layer_is_the_plain_product():
     for c, g, p in zip(c_ps, g_ps, params):
         assert c.shape == p.shape
         torch.testing.assert_close(c, g, rtol=1e-5, atol=1e-6)
+
+
+def test_each_compiled_update_keeps_graphs_of_its_own(monkeypatch):
+    """C.compile_whole gives every function it compiles a dynamo cache of its own: agents of other
+    configurations in one process (a sweep worker's successive jobs) never share the per-code
+    recompile limit, which under fullgraph=True would be a hard error once exceeded."""
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
+
+    class Scaled:
+        def __init__(self, k: float) -> None:
+            self.k = k
+
+        @torch.no_grad()
+        def step(self, x: torch.Tensor) -> torch.Tensor:
+            return x * self.k + 1
+
+    x = torch.ones(3)
+    for k in (2.0, 3.0, 5.0):
+        assert torch.equal(C.compile_whole(Scaled(k).step)(x), x * k + 1)

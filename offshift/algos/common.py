@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, TypeVar
 
@@ -416,8 +417,20 @@ def adam_step_(adam: AdamTensors, grads: Sequence[torch.Tensor]) -> None:
 def compile_whole(fn: F_) -> F_:
     """``torch.compile`` over a whole update (losses, gradients, optimizer steps, targets):
     ``fullgraph=True``, so a graph break is an error instead of a silent slow path, and
-    inductor's C++ wrapper, which calls the graph's kernels without a Python line each."""
-    return torch.compile(fn, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})  # type: ignore[return-value]
+    inductor's C++ wrapper, which calls the graph's kernels without a Python line each.
+
+    Dynamo keeps its compiled graphs per code object, at most ``recompile_limit`` (8) of them,
+    and an update method under ``@torch.no_grad()`` enters through torch's one shared wrapper
+    frame: every agent of every algorithm in a process would share those 8 entries, and with
+    ``fullgraph`` the ninth graph (a sweep worker's fifth TD3 configuration) is an error. So each
+    call compiles a function with a code object of its own: an agent's graphs are its own."""
+
+    def update(*args: Any, **kwargs: Any) -> Any:
+        return fn(*args, **kwargs)
+
+    own = types.FunctionType(update.__code__.replace(), update.__globals__, getattr(fn, "__name__", "update"),
+                             update.__defaults__, update.__closure__)
+    return torch.compile(own, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})  # type: ignore[return-value]
 
 
 def batch_tensors(
