@@ -270,7 +270,6 @@ def test_init_offsets():
     torch.testing.assert_close(b.q_target(obs), b.q(obs))
 
 
-
 @pytest.mark.slow
 @pytest.mark.parametrize("name,kw", [("dqn", dict(target_update_period=3)), ("rnd", dict(rnd_bonus_timing="sample"))])
 def test_compiled_update_matches_eager_and_resumes(name, kw):

@@ -36,6 +36,14 @@ def _buffer(data, shifts, seed: int) -> Buffer:
     return Buffer.from_transitions(data, reward_columns(data, shifts), device=DEVICE, seed=seed)
 
 
+def _assert_nets_close(eager, compiled, nets) -> None:
+    """The named networks of an eager and a compiled agent, tensor for tensor, to float tolerance."""
+    for net in nets:
+        a, b = getattr(eager, net).state_dict(), getattr(compiled, net).state_dict()
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
+
+
 @pytest.mark.parametrize("name", sorted(OFFLINE))
 def test_member_of_a_gpu_sweep_is_its_single_run(name):
     mod = OFFLINE[name]
@@ -100,10 +108,7 @@ def test_bcq_whole_update_compiled_on_the_device_matches_eager():
               for flag in (False, True)]
     for agent in agents:
         _updates(agent, _buffer(data, [0.0, 1.0], 5), 16, 4)
-    for net in ("actor", "critic"):
-        eager, compiled = (getattr(a, net).state_dict() for a in agents)
-        for k in eager:
-            torch.testing.assert_close(eager[k], compiled[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
+    _assert_nets_close(*agents, ("actor", "critic"))
 
 
 def test_td3_whole_update_compiled_on_the_device_matches_eager():
@@ -121,10 +126,7 @@ def test_td3_whole_update_compiled_on_the_device_matches_eager():
         for b in batches:
             agent.update(b)
         agents.append(agent)
-    for net in ("actor", "critic", "actor_target", "critic_target"):
-        eager, compiled = (getattr(a, net).state_dict() for a in agents)
-        for k in eager:
-            torch.testing.assert_close(eager[k], compiled[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
+    _assert_nets_close(*agents, ("actor", "critic", "actor_target", "critic_target"))
 
 
 def test_dqn_q_step_compiled_on_the_device_matches_eager():
@@ -141,7 +143,4 @@ def test_dqn_q_step_compiled_on_the_device_matches_eager():
         for b in batches:
             agent.update(b)
         agents.append(agent)
-    for net in ("q", "q_target"):
-        eager, compiled = (getattr(a, net).state_dict() for a in agents)
-        for k in eager:
-            torch.testing.assert_close(eager[k], compiled[k], rtol=1e-4, atol=1e-5, msg=f"{net} {k}")
+    _assert_nets_close(*agents, ("q", "q_target"))

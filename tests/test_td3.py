@@ -336,7 +336,6 @@ def test_export_reads_the_actor_of_the_shared_and_of_the_older_state_layout(tmp_
             np.testing.assert_array_equal(b, layer.bias[0, 0].detach().numpy())
 
 
-
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["td3", "rrs", "bootstrapped-td3"])
 def test_compiled_update_matches_eager_and_resumes(variant):
