@@ -50,6 +50,25 @@ def test_adam_tensors_refuses_what_it_does_not_implement():
             C.adam_tensors(opt)
 
 
+
+def test_adam_tensors_are_kept_until_a_checkpoint_or_new_hyper_parameters_replace_them():
+    ours, theirs = _params(torch.float32), _params(torch.float32)
+    opt, other = C.adam(ours, 3e-3), C.adam(theirs, 3e-3)
+    first = C.adam_tensors(opt)
+    assert C.adam_tensors(opt) is first  # built once, not per update
+    grads = [torch.ones_like(p) for p in ours]
+    C.adam_step_(first, grads)
+    C.adam_step_(C.adam_tensors(other), grads)
+    C.adam_step_(C.adam_tensors(other), grads)
+    opt.load_state_dict(other.state_dict())  # a resumed checkpoint: torch builds new state tensors
+    loaded = C.adam_tensors(opt)
+    for p, m, v, s in zip(ours, loaded.exp_avgs, loaded.exp_avg_sqs, loaded.steps, strict=True):
+        st = opt.state[p]
+        assert m is st["exp_avg"] and v is st["exp_avg_sq"] and s is st["step"] and s == 2
+    assert [p is q for p, q in zip(loaded.params, ours, strict=True)] == [True] * len(ours)
+    opt.param_groups[0]["lr"] = 1e-4
+    assert C.adam_tensors(opt).lr == 1e-4
+
 def test_mlp_at_other_tensors_is_the_mlp_with_those_parameters():
     a = VectorizedMLP(4, [8, 8], 2, 3, member_generators(0, 3, shared=False))
     b = VectorizedMLP(4, [8, 8], 2, 3, member_generators(1, 3, shared=False))

@@ -219,22 +219,31 @@ class BCQ:
 
     # -- training -----------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
-        cfg, m = self.config, self.members
-        obs, actions, rewards, next_obs, not_done = C.batch_tensors(batch, self.dtype, self.device, m)
-        b, g, lat = obs.shape[0], self.generator, self.latent_dim
+        cfg = self.config
+        cast = C.batch_cast(batch, self.dtype, self.device, self.members)
+        b, g, lat, like = cast[0].shape[0], self.generator, self.latent_dim, cast[0]
         # All noise of this update, [B, ...], shared by every member (common random numbers).
-        eps = C.randn((b, lat), g, obs)
-        z_target = C.randn((b, cfg.num_sampled_actions, lat), g, obs).clamp(-cfg.latent_clip, cfg.latent_clip)
-        z_actor = C.randn((b, lat), g, obs).clamp(-cfg.latent_clip, cfg.latent_clip)
-        inputs = (obs, actions, rewards, next_obs, not_done, eps, z_target, z_actor)
+        noise = (C.randn((b, lat), g, like), C.randn((b, cfg.num_sampled_actions, lat), g, like),
+                 C.randn((b, lat), g, like))
         if self._in_graph is not None:
             adams = tuple(C.adam_tensors(o) for o in (self.vae_optimizer, self.critic_optimizer, self.actor_optimizer))
-            terms = self._in_graph(adams, *inputs)
+            metrics = self._in_graph(adams, *cast, *noise)
         else:
-            terms = self._update_eager(*inputs)
-        vae_loss, recon_loss, kl_loss, critic_loss, q1_data, target, actor_loss = terms
+            metrics = self._metrics(*self._update_eager(*self._inputs(*cast, *noise)))
         self.num_updates += 1
+        return metrics
 
+    def _inputs(self, *cast_and_noise: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The steps' inputs from :func:`C.batch_cast`'s tensors and the raw noise ``(eps, z_target,
+        z_actor)``: the batch laid out (:func:`C.batch_arrange`), both latent draws clipped."""
+        *cast, eps, z_target, z_actor = cast_and_noise
+        clip = self.config.latent_clip
+        return (*C.batch_arrange(*cast), eps, z_target.clamp(-clip, clip), z_actor.clamp(-clip, clip))
+
+    def _metrics(self, vae_loss: torch.Tensor, recon_loss: torch.Tensor, kl_loss: torch.Tensor,
+                 critic_loss: torch.Tensor, q1_data: torch.Tensor, target: torch.Tensor,
+                 actor_loss: torch.Tensor) -> dict[str, torch.Tensor]:
+        m = self.members
         shared = lambda t: t.detach().expand(m)  # noqa: E731 -- one VAE for all members
         return {
             "critic_loss": critic_loss.detach(),
@@ -301,16 +310,21 @@ class BCQ:
         return vae_loss, recon_loss, kl_loss, critic_loss, q1_data, target, actor_loss
 
     @torch.no_grad()
-    def update_in_graph(
+    def update_in_graph(self, adams: Sequence[C.AdamTensors], *cast_and_noise: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The whole update as one function of tensors, which ``compile=True`` compiles: from
+        :func:`C.batch_cast`'s tensors and the raw noise to the metrics, through
+        :meth:`_steps_in_graph`. Eager, it computes what :meth:`update`'s eager path computes
+        (tests/test_reference_bcq.py); it is the path only ``compile=True`` takes."""
+        return self._metrics(*self._steps_in_graph(adams, *self._inputs(*cast_and_noise)))
+
+    def _steps_in_graph(
         self, adams: Sequence[C.AdamTensors], obs: torch.Tensor, actions: torch.Tensor,
         rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor, eps: torch.Tensor,
         z_target: torch.Tensor, z_actor: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
-        """Steps 1-4 as one function of tensors, which ``compile=True`` compiles whole: the
-        losses of :meth:`_update_eager`, their gradients by ``torch.func.grad`` with respect to
-        the parameter tensors ``adams`` holds (VAE, critic, actor: :func:`C.adam_tensors`), each
-        step by :func:`C.adam_step_`. Eager, it computes what :meth:`_update_eager` computes
-        (tests/test_reference_bcq.py); it is the path only ``compile=True`` takes."""
+        """Steps 1-4: the losses of :meth:`_update_eager`, their gradients by ``torch.func.grad``
+        with respect to the parameter tensors ``adams`` holds (VAE, critic, actor:
+        :func:`C.adam_tensors`), each step by :func:`C.adam_step_`."""
         vae_adam, critic_adam, actor_adam = adams
 
         def vae_loss(ps: list[torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:

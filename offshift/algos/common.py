@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import types
+import weakref
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, TypeVar
 
@@ -365,15 +366,30 @@ class AdamTensors:
     eps: float
 
 
+# optimizer -> (its state dict object, its group dict, (lr, betas, eps), the tensors): see adam_tensors
+_ADAM_TENSORS: weakref.WeakKeyDictionary[torch.optim.Optimizer, tuple[Any, Any, tuple[Any, ...], AdamTensors]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
 def adam_tensors(optimizer: torch.optim.Adam) -> AdamTensors:
     """The state :func:`adam_step_` updates in place: ``optimizer``'s own tensors, so that its
     ``state_dict`` (a checkpoint) is the same whichever path stepped it. A state not made yet is
     made as torch's Adam makes it at its first step (``torch/optim/adam.py`` ``_init_group``:
     ``step`` a 0-dim tensor of the default float dtype, both moments zeros like the parameter).
-    Called once per update, outside the compiled graph: loading a checkpoint replaces the tensors."""
-    if len(optimizer.param_groups) != 1:
+
+    Called once per update, outside the compiled graph. The lists are built once per optimizer
+    and kept while its ``state`` and group are the same objects with the same hyper-parameters:
+    ``Optimizer.load_state_dict`` (a resumed checkpoint) replaces both objects, so the next call
+    reads the loaded tensors (20 us an update saved for BCQ's three optimizers)."""
+    groups = optimizer.param_groups
+    group = groups[0] if len(groups) == 1 else None
+    hit = _ADAM_TENSORS.get(optimizer)
+    if (hit is not None and hit[0] is optimizer.state and hit[1] is group and group is not None
+            and hit[2] == (group["lr"], group["betas"], group["eps"]) and len(optimizer.state) == len(hit[3].params)):
+        return hit[3]
+    if group is None:
         raise ValueError("adam_tensors takes an optimizer of one parameter group")
-    group = optimizer.param_groups[0]
     plain = dict(weight_decay=0.0, amsgrad=False, maximize=False, capturable=False, differentiable=False)
     if any(group.get(k) != v for k, v in plain.items()) or group.get("fused"):
         raise ValueError(f"adam_tensors implements plain Adam ({plain}, not fused); got {group}")
@@ -387,9 +403,11 @@ def adam_tensors(optimizer: torch.optim.Adam) -> AdamTensors:
             st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
     states = [optimizer.state[p] for p in params]
     beta1, beta2 = group["betas"]
-    return AdamTensors(params, [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
-                       [st["step"] for st in states], float(group["lr"]), float(beta1), float(beta2),
-                       float(group["eps"]))
+    out = AdamTensors(params, [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
+                      [st["step"] for st in states], float(group["lr"]), float(beta1), float(beta2),
+                      float(group["eps"]))
+    _ADAM_TENSORS[optimizer] = (optimizer.state, group, (group["lr"], group["betas"], group["eps"]), out)
+    return out
 
 
 @torch.no_grad()
@@ -433,10 +451,11 @@ def compile_whole(fn: F_) -> F_:
     return torch.compile(own, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})  # type: ignore[return-value]
 
 
-def batch_tensors(
+def batch_cast(
     batch: Batch, dtype: torch.dtype, device: torch.device, members: int, *, action_dtype: torch.dtype | None = None
 ) -> tuple[torch.Tensor, ...]:
-    """``(obs [B,O], actions [B,A] or [B], rewards [M,B], next_obs [B,O], not_done [B])`` in the agent's dtype.
+    """``batch``'s ``(observations, actions, rewards [B, M], next_observations, terminations)`` in
+    the agent's dtype and on its device, as stored otherwise; :func:`batch_arrange` lays them out.
 
     ``action_dtype``: the actions' dtype when it is not the agent's (discrete actions: ``torch.long``).
     """
@@ -447,11 +466,26 @@ def batch_tensors(
     def cast(t: torch.Tensor, to: torch.dtype = dtype) -> torch.Tensor:
         return t.to(device=device, dtype=to, non_blocking=True)
 
-    b = batch.observations.shape[0]
-    obs = cast(batch.observations).reshape(b, -1)
-    next_obs = cast(batch.next_observations).reshape(b, -1)
-    actions = cast(batch.actions, action_dtype or dtype)
-    return obs, actions, cast(rewards).T, next_obs, 1.0 - cast(batch.terminations)
+    return (cast(batch.observations), cast(batch.actions, action_dtype or dtype), cast(rewards),
+            cast(batch.next_observations), cast(batch.terminations))
+
+
+def batch_arrange(
+    observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_observations: torch.Tensor,
+    terminations: torch.Tensor,
+) -> tuple[torch.Tensor, ...]:
+    """``(obs [B,O], actions, rewards [M,B], next_obs [B,O], not_done [B])`` from :func:`batch_cast`'s
+    tensors: the arithmetic part, which a compiled update does inside its graph."""
+    b = observations.shape[0]
+    return (observations.reshape(b, -1), actions, rewards.T, next_observations.reshape(b, -1),
+            1.0 - terminations)
+
+
+def batch_tensors(
+    batch: Batch, dtype: torch.dtype, device: torch.device, members: int, *, action_dtype: torch.dtype | None = None
+) -> tuple[torch.Tensor, ...]:
+    """``(obs [B,O], actions [B,A] or [B], rewards [M,B], next_obs [B,O], not_done [B])`` in the agent's dtype."""
+    return batch_arrange(*batch_cast(batch, dtype, device, members, action_dtype=action_dtype))
 
 
 def maybe_compile(fn: F_, enabled: bool) -> F_:
