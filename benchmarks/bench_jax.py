@@ -593,10 +593,10 @@ class Meter:
                 return n / w, (time.process_time() - c0) / w
 
 
-def offshift_meter(algo: str, members: int) -> Meter:
+def offshift_meter(algo: str, members: int, compile: bool = False) -> Meter:
     from offshift.algos.registry import Spaces
 
-    mod, cfg = BO.offshift_config(algo, "small", False)
+    mod, cfg = BO.offshift_config(algo, "small", compile)
     spaces = Spaces(obs_shape=(OBS_DIM,), discrete=False, action_dim=ACT_DIM, action_low=(-1.0,) * ACT_DIM,
                     action_high=(1.0,) * ACT_DIM)
     agent = mod.make(cfg, spaces, members=members, seed=0)
@@ -640,8 +640,11 @@ def jax_meter(algo: str, members: int, variant: str = "c1") -> Meter:
     return Meter(step)
 
 
-def side_by_side(algo: str, members: int, variants: list[str], seconds: float, rounds: int) -> dict[str, float]:
+def side_by_side(algo: str, members: int, variants: list[str], seconds: float, rounds: int,
+                 compile: bool = False) -> dict[str, float]:
     meters = {"offshift": offshift_meter(algo, members)}
+    if compile and algo == "bcq":  # BCQ's whole update as one graph (CQL's compiled helpers are slower: off)
+        meters["offshift compiled"] = offshift_meter(algo, members, compile=True)
     for v in variants if algo == "cql" else ["-"]:
         meters[f"jax {v}" if algo == "cql" else "jax"] = jax_meter(algo, members, v if algo == "cql" else "c1")
     res: dict[str, list[tuple[float, float]]] = {k: [] for k in meters}
@@ -657,7 +660,7 @@ def side_by_side(algo: str, members: int, variants: list[str], seconds: float, r
     for k, v in res.items():
         rs = [r for r, _ in v]
         cpu = statistics.median(c for _, c in v)
-        print(f"  {algo} small M={members:<2} {k:<14} {med[k]:8.1f} upd/s (rounds {min(rs):.1f}-{max(rs):.1f}; "
+        print(f"  {algo} small M={members:<2} {k:<17} {med[k]:8.1f} upd/s (rounds {min(rs):.1f}-{max(rs):.1f}; "
               f"cpu/wall {cpu:.2f}) x{med[k] / med['offshift']:.2f} | {per_cpu[k]:8.1f} upd/cpu-s "
               f"x{per_cpu[k] / per_cpu['offshift']:.2f} vs offshift  [{load()}]", flush=True)
     print(f"  (load 1-min over the rounds: {min(loads):.2f}-{max(loads):.2f})")
@@ -675,6 +678,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds (median reported)")
     p.add_argument("--tcmalloc", action="store_true", help=f"re-exec with LD_PRELOAD={TCMALLOC}")
     p.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU (read at import)")
+    p.add_argument("--compile", action="store_true", help="also time BCQ's compile=True update in the same rounds")
     args = p.parse_args(argv)
 
     if args.tcmalloc:
@@ -709,7 +713,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\nupdates/s, one thread, median of {args.rounds} alternating rounds of >= {args.seconds:g} s")
     for algo in algos:
         for m in (int(x) for x in args.members.split(",")):
-            side_by_side(algo, m, variants, args.seconds, args.rounds)
+            side_by_side(algo, m, variants, args.seconds, args.rounds, compile=args.compile)
 
 
 if __name__ == "__main__":
