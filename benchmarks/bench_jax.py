@@ -641,7 +641,9 @@ def jax_meter(algo: str, members: int, variant: str = "c1") -> Meter:
 
 
 def side_by_side(algo: str, members: int, variants: list[str], seconds: float, rounds: int,
-                 compile: bool = False) -> dict[str, float]:
+                 compile: bool = False) -> tuple[dict[str, float], dict[str, float]]:
+    """Median updates/s (wall, and per CPU-second) of offshift and the JAX reference, timed in
+    alternating rounds so that a drift of the host's speed falls on both alike."""
     meters = {"offshift": offshift_meter(algo, members)}
     if compile and algo == "bcq":  # BCQ's whole update as one graph (CQL's compiled helpers are slower: off)
         meters["offshift compiled"] = offshift_meter(algo, members, compile=True)
@@ -664,7 +666,7 @@ def side_by_side(algo: str, members: int, variants: list[str], seconds: float, r
               f"cpu/wall {cpu:.2f}) x{med[k] / med['offshift']:.2f} | {per_cpu[k]:8.1f} upd/cpu-s "
               f"x{per_cpu[k] / per_cpu['offshift']:.2f} vs offshift  [{load()}]", flush=True)
     print(f"  (load 1-min over the rounds: {min(loads):.2f}-{max(loads):.2f})")
-    return med
+    return med, per_cpu
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -323,8 +323,11 @@ def update_flops(algo: str, preset: str, members: int = 1) -> float:
     return float(sum(terms.values()))
 
 
-def jax_rates(members: list[int], seconds: float, variant: str) -> dict[str, tuple[float, float]] | str:
-    """``{"bcq/small/M=1": (ups, cpu/wall), ...}`` from bench_jax's reference (one thread), or why there are none."""
+def jax_rates(members: list[int], seconds: float, variant: str, rounds: int,
+              compile: bool) -> dict[str, tuple[dict[str, float], dict[str, float]]] | str:
+    """``{"bcq/small/M=1": (median upd/s, median upd/CPU-s), ...}``, each a dict over ``offshift``,
+    ``offshift compiled`` (BCQ, with ``compile``) and ``jax ...``: bench_jax's reference (one thread)
+    timed in alternating rounds with offshift, or why there are none."""
     if "jax" in sys.modules:
         return "jax was imported before its XLA_FLAGS could be set"
     try:
@@ -335,7 +338,7 @@ def jax_rates(members: list[int], seconds: float, variant: str) -> dict[str, tup
     out = {}
     for algo in ("bcq", "cql"):
         for m in members:
-            out[f"{algo}/small/M={m}"] = BJ.jax_meter(algo, m, variant).measure(seconds)
+            out[f"{algo}/small/M={m}"] = BJ.side_by_side(algo, m, [variant], seconds, rounds, compile=compile)
     return out
 
 
@@ -447,6 +450,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--shapes", action="store_true", help="also time matmuls of the small presets' own shapes")
     p.add_argument("--skip-jax", action="store_true")
     p.add_argument("--jax-variant", default="s-c32", help="bench_jax's CQL critic variant (see bench_jax.py)")
+    p.add_argument("--jax-rounds", type=int, default=3, help="alternating rounds of offshift and JAX (median)")
     p.add_argument("--skip-d3rlpy", action="store_true")
     p.add_argument("--d3rlpy-python", default=None, help="python of a venv with d3rlpy (else $D3RLPY_PYTHON)")
     p.add_argument("--d3rlpy-worker", action="store_true", help=argparse.SUPPRESS)
@@ -542,23 +546,22 @@ def main(argv: list[str] | None = None) -> None:
     if args.skip_jax or "small" not in presets:
         print("JAX reference skipped")
     else:
-        theirs_j = jax_rates([1, mm], args.seconds, args.jax_variant)
+        print(f"JAX reference (benchmarks/bench_jax.py, CQL variant {args.jax_variant}, one thread), "
+              f"timed in {args.jax_rounds} alternating rounds with offshift (medians):")
+        theirs_j = jax_rates([1, mm], args.seconds, args.jax_variant, args.jax_rounds, args.compile)
         if isinstance(theirs_j, str):
             print(f"JAX reference skipped: {theirs_j}")
         else:
-            print(f"JAX reference (benchmarks/bench_jax.py, CQL variant {args.jax_variant}, one thread):")
-            for key, (r, c) in theirs_j.items():
+            print("paired ratios:")
+            for key, (med, per_cpu) in theirs_j.items():
                 algo, preset, mtag = key.split("/")
-                ok_key = f"{algo}/{preset}" + ("" if mtag == "M=1" else f"/{mtag}")
-                ok = ours[ok_key]
-                f = update_flops(algo, preset, int(mtag[2:]))
-                print(f"  {key:<15} JAX {r:7.1f} upd/s ({100 * f * r / peak:4.1f}% of peak)   offshift {ok:7.1f}   "
-                      f"offshift/JAX x{ok / r:.2f}; per CPU-second x{ours_cpu[ok_key] / (r / c):.2f}   "
-                      f"[cpu/wall {c:.2f}; {load()}]")
-                ck = f"{algo}/{preset}/compiled/{mtag}"
-                if ck in ours:
-                    print(f"  {'':<15} offshift compile=True {ours[ck]:7.1f}   offshift/JAX x{ours[ck] / r:.2f}; "
-                          f"per CPU-second x{ours_cpu[ck] / (r / c):.2f}")
+                jk = next(k for k in med if k.startswith("jax"))
+                r, f = med[jk], update_flops(algo, preset, int(mtag[2:]))
+                for ok in [k for k in med if k.startswith("offshift")]:
+                    print(f"  {key:<15} JAX {r:7.1f} upd/s ({100 * f * r / peak:4.1f}% of peak)   {ok:<17} "
+                          f"{med[ok]:7.1f} ({100 * f * med[ok] / peak:4.1f}%)   offshift/JAX x{med[ok] / r:.2f}; "
+                          f"per CPU-second x{per_cpu[ok] / per_cpu[jk]:.2f}")
+            print(f"  [{load()}]")
 
     print()
     if args.skip_d3rlpy:
