@@ -143,10 +143,27 @@ class Buffer:
         self.rewards = torch.zeros((capacity, num_rewards), **f32)
         self.terminations = torch.zeros((capacity,), **f32)
         self.masks = torch.zeros((capacity, num_masks), **f32) if num_masks else None
+        # An online collector appends one row per env step. On CPU a row goes in through numpy
+        # views of the same storage: ~1 us a field where torch's indexed copy costs ~8, with the
+        # same float32 values (both cast a float64 input by rounding to nearest).
+        self._make_row_views()
         self.size = 0
         self.pos = 0
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(int(seed))
+
+    def _make_row_views(self) -> None:
+        on_cpu = self.device.type == "cpu"
+        self._row_views = [t.numpy() for t in (self.observations, self.actions, self.rewards,
+                                               self.next_observations, self.terminations)] if on_cpu else None
+        self._mask_rows = self.masks.numpy() if on_cpu and self.masks is not None else None
+
+    def __getstate__(self) -> dict[str, Any]:  # a copy's views must be of its own tensors
+        return {k: v for k, v in self.__dict__.items() if k not in ("_row_views", "_mask_rows")}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._make_row_views()
 
     # -- filling ------------------------------------------------------------------------
     @classmethod
@@ -194,14 +211,25 @@ class Buffer:
     ) -> None:
         """Append one transition; ``rewards`` is ``[M]`` (already relabeled per column)."""
         i = self.pos
-        self.observations[i] = torch.as_tensor(observation, dtype=torch.float32)
-        self.actions[i] = torch.as_tensor(action, dtype=self.actions.dtype)
-        self.rewards[i] = torch.as_tensor(rewards, dtype=torch.float32)
-        self.next_observations[i] = torch.as_tensor(next_observation, dtype=torch.float32)
-        self.terminations[i] = float(terminated)
         if self.masks is not None:
             assert mask is not None, "this buffer stores bootstrap masks: pass mask"
-            self.masks[i] = torch.as_tensor(mask, dtype=torch.float32)
+        if self._row_views is not None:
+            obs_rows, act_rows, reward_rows, next_rows, term_rows = self._row_views
+            obs_rows[i] = observation
+            act_rows[i] = action
+            reward_rows[i] = rewards
+            next_rows[i] = next_observation
+            term_rows[i] = float(terminated)
+            if self._mask_rows is not None:
+                self._mask_rows[i] = mask
+        else:
+            self.observations[i] = torch.as_tensor(observation, dtype=torch.float32)
+            self.actions[i] = torch.as_tensor(action, dtype=self.actions.dtype)
+            self.rewards[i] = torch.as_tensor(rewards, dtype=torch.float32)
+            self.next_observations[i] = torch.as_tensor(next_observation, dtype=torch.float32)
+            self.terminations[i] = float(terminated)
+            if self.masks is not None:
+                self.masks[i] = torch.as_tensor(mask, dtype=torch.float32)
         self.pos = (self.pos + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 

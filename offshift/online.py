@@ -119,6 +119,7 @@ class Collector:
         self._ep_actions: list[np.ndarray] = []
         self.recorder: ReplayLogWriter | None = None
         """Where raw transitions are recorded (``--record-replay``); None records nothing."""
+        self._reward_rows: dict[tuple[Any, ...], np.ndarray] = {}  # reward_row's recent results
 
     # -- helpers ------------------------------------------------------------------------
     def episode_seed(self, episode: int) -> int:
@@ -146,14 +147,28 @@ class Collector:
         )
 
     def reward_row(self, reward: float, terminated: bool, shifts: Sequence[float]) -> np.ndarray:
-        """``[k*r + b_m]_m`` as float32, by the offline relabel's own function."""
-        r = np.array([reward], dtype=np.float64)
-        d = np.array([terminated])
-        cols = [
-            shifted_rewards(r, d, shift=b, scale=self.scale, terminal_mode=self.terminal_mode, gamma=self.gamma)[0]
-            for b in shifts
-        ]
-        return np.asarray(cols, dtype=np.float32)
+        """``[k*r + b_m]_m`` as float32 (read-only), by the offline relabel's own function.
+
+        Most envs repeat a few reward values (MountainCar's -1, MiniGrid's 0), so the rows of
+        the last 256 distinct arguments are kept: a repeat costs a dict lookup instead of one
+        relabel per shift (~10 us each). The key holds the reward's sign, so -0.0 and 0.0,
+        which compare equal, keep rows of their own."""
+        key = (reward, math.copysign(1.0, reward), terminated, tuple(shifts), self.scale, self.terminal_mode,
+               self.gamma)
+        row = self._reward_rows.get(key)
+        if row is None:
+            r = np.array([reward], dtype=np.float64)
+            d = np.array([terminated])
+            cols = [
+                shifted_rewards(r, d, shift=b, scale=self.scale, terminal_mode=self.terminal_mode, gamma=self.gamma)[0]
+                for b in shifts
+            ]
+            row = np.asarray(cols, dtype=np.float32)
+            row.setflags(write=False)
+            if len(self._reward_rows) >= 256:
+                self._reward_rows.clear()
+            self._reward_rows[key] = row
+        return row
 
     def _random_action(self) -> np.ndarray:
         if self.spaces.discrete:

@@ -411,6 +411,53 @@ def test_buffer_checkpoint_holds_only_the_filled_rows():
     assert torch.equal(other.sample(4).observations, buf.sample(4).observations)  # generator state restored
 
 
+def test_buffer_rows_go_in_as_torch_would_put_them():
+    """On CPU add() writes through numpy views of the buffer's tensors: the same float32 values as
+    torch's indexed copy of a float64 row, ints kept, masks too, the ring wrapping, and a copy of
+    the buffer writing to its own tensors."""
+    import copy
+
+    from offshift.buffer import Buffer
+
+    rng = np.random.default_rng(3)
+    rows = [(rng.normal(size=5) * 1e3, rng.normal(size=2), rng.normal(size=3), rng.normal(size=5) * 1e-3,
+             bool(i % 3 == 0), (rng.random(3) < 0.5).astype(np.float64)) for i in range(7)]
+    buf = Buffer(4, (5,), (2,), num_rewards=3, num_masks=3)
+    for row in rows:
+        buf.add(*row)
+    assert buf.size == 4 and buf.pos == 7 % 4
+    for j, (o, a, r, n, t, m) in enumerate(rows[3:]):  # rows 3..6 sit at slots 3, 0, 1, 2
+        i = (3 + j) % 4
+        for got, want in ((buf.observations, o), (buf.actions, a), (buf.rewards, r), (buf.next_observations, n),
+                          (buf.masks, m)):
+            assert torch.equal(got[i], torch.as_tensor(want, dtype=torch.float32))
+        assert buf.terminations[i] == float(t)
+    discrete = Buffer(3, (2,), (), discrete_actions=True)
+    discrete.add(np.zeros(2), np.asarray(2, dtype=np.int64), np.ones(1), np.zeros(2), False)
+    assert discrete.actions[0].item() == 2 and discrete.actions.dtype == torch.int64
+    twin = copy.deepcopy(buf)
+    twin.add(*rows[0])
+    assert torch.equal(twin.observations[3], torch.as_tensor(rows[0][0], dtype=torch.float32))
+    assert torch.equal(buf.observations[3], torch.as_tensor(rows[3][0], dtype=torch.float32))
+
+
+def test_collector_reward_rows_are_the_relabel_and_stay_so_when_repeated():
+    from offshift.online import Collector
+
+    c = Collector("MountainCar-v0", seed=0, scale=2.0, terminal_mode="absorbing", gamma=0.9)
+    shifts = (-0.5, 0.0, 3.0)
+    for reward, terminal in [(-1.0, False), (-1.0, True), (-1.0, False), (-0.0, False), (0.0, False), (0.3, True)]:
+        got = c.reward_row(reward, terminal, shifts)
+        want = [shifted_rewards(np.array([reward]), np.array([terminal]), shift=b, scale=2.0,
+                                terminal_mode="absorbing", gamma=0.9)[0] for b in shifts]
+        assert got.dtype == np.float32 and got.view(np.uint32).tolist() == np.asarray(want, np.float32).view(
+            np.uint32).tolist()
+        assert not got.flags.writeable  # a kept row cannot be changed by a caller
+    # -0.0 and 0.0 compare equal but are two rows: with b = -0.0 only the first stays -0.0
+    assert c.reward_row(-0.0, False, (-0.0,)).view(np.uint32)[0] != c.reward_row(0.0, False, (-0.0,)).view(
+        np.uint32)[0]
+
+
 def test_a_budget_that_ends_inside_the_random_warm_up_is_refused(capsys):
     # TD3's paper preset acts at random for its first 25,000 steps (sfujim/TD3 start_timesteps)
     code, _, err = run_cli(["online", "--algo", "td3", "--env", "Hopper-v5", "--steps", "20000", "--out",
