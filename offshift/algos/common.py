@@ -382,14 +382,14 @@ def adam_tensors(optimizer: torch.optim.Adam) -> AdamTensors:
     and kept while its ``state`` and group are the same objects with the same hyper-parameters:
     ``Optimizer.load_state_dict`` (a resumed checkpoint) replaces both objects, so the next call
     reads the loaded tensors (20 us an update saved for BCQ's three optimizers)."""
-    groups = optimizer.param_groups
-    group = groups[0] if len(groups) == 1 else None
-    hit = _ADAM_TENSORS.get(optimizer)
-    if (hit is not None and hit[0] is optimizer.state and hit[1] is group and group is not None
-            and hit[2] == (group["lr"], group["betas"], group["eps"]) and len(optimizer.state) == len(hit[3].params)):
-        return hit[3]
-    if group is None:
+    if len(optimizer.param_groups) != 1:
         raise ValueError("adam_tensors takes an optimizer of one parameter group")
+    group = optimizer.param_groups[0]
+    hyper = (group["lr"], group["betas"], group["eps"])
+    hit = _ADAM_TENSORS.get(optimizer)
+    if (hit is not None and hit[0] is optimizer.state and hit[1] is group and hit[2] == hyper
+            and len(optimizer.state) == len(hit[3].params)):
+        return hit[3]
     plain = dict(weight_decay=0.0, amsgrad=False, maximize=False, capturable=False, differentiable=False)
     if any(group.get(k) != v for k, v in plain.items()) or group.get("fused"):
         raise ValueError(f"adam_tensors implements plain Adam ({plain}, not fused); got {group}")
@@ -406,7 +406,7 @@ def adam_tensors(optimizer: torch.optim.Adam) -> AdamTensors:
     out = AdamTensors(params, [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
                       [st["step"] for st in states], float(group["lr"]), float(beta1), float(beta2),
                       float(group["eps"]))
-    _ADAM_TENSORS[optimizer] = (optimizer.state, group, (group["lr"], group["betas"], group["eps"]), out)
+    _ADAM_TENSORS[optimizer] = (optimizer.state, group, hyper, out)
     return out
 
 
