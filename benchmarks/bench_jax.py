@@ -645,7 +645,7 @@ def side_by_side(algo: str, members: int, variants: list[str], seconds: float, r
     """Median updates/s (wall, and per CPU-second) of offshift and the JAX reference, timed in
     alternating rounds so that a drift of the host's speed falls on both alike."""
     meters = {"offshift": offshift_meter(algo, members)}
-    if compile and algo == "bcq":  # BCQ's whole update as one graph (CQL's compiled helpers are slower: off)
+    if compile:  # the whole update as one graph
         meters["offshift compiled"] = offshift_meter(algo, members, compile=True)
     for v in variants if algo == "cql" else ["-"]:
         meters[f"jax {v}" if algo == "cql" else "jax"] = jax_meter(algo, members, v if algo == "cql" else "c1")
@@ -680,7 +680,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds (median reported)")
     p.add_argument("--tcmalloc", action="store_true", help=f"re-exec with LD_PRELOAD={TCMALLOC}")
     p.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU (read at import)")
-    p.add_argument("--compile", action="store_true", help="also time BCQ's compile=True update in the same rounds")
+    p.add_argument("--compile", action="store_true", help="also time offshift's compile=True update in the same rounds")
     args = p.parse_args(argv)
 
     if args.tcmalloc:

@@ -28,9 +28,9 @@ minibatch so that only the update is timed, for offshift and d3rlpy alike):
    (d3rlpy 2.8.1 pins gymnasium==1.0.0, which --no-deps skips; its update path does not need it).
    Otherwise that part is skipped with a message.
 7. with ``--compile``, offshift at ``compile=True`` beside each eager row, at M=1 and M=--members,
-   and in the JAX and d3rlpy comparisons: for BCQ the whole update (losses, ``torch.func.grad``,
-   Adam steps, targets) as one inductor graph; for CQL only its loss helpers. The first update's
-   time is printed too: it is the compile (shorter when inductor's on-disk cache is warm).
+   and in the JAX and d3rlpy comparisons: the whole update (losses, gradients by ``torch.func``
+   or written out, Adam steps, targets) as one inductor graph, for BCQ and CQL alike. The first
+   update's time is printed too: it is the compile (shorter when inductor's on-disk cache is warm).
 
 Every rate is printed with ``os.getloadavg()``: a figure taken at a load above ~1 on this
 two-core machine is a busy-machine figure, not one to quote.
@@ -326,7 +326,7 @@ def update_flops(algo: str, preset: str, members: int = 1) -> float:
 def jax_rates(members: list[int], seconds: float, variant: str, rounds: int,
               compile: bool) -> dict[str, tuple[dict[str, float], dict[str, float]]] | str:
     """``{"bcq/small/M=1": (median upd/s, median upd/CPU-s), ...}``, each a dict over ``offshift``,
-    ``offshift compiled`` (BCQ, with ``compile``) and ``jax ...``: bench_jax's reference (one thread)
+    ``offshift compiled`` (with ``compile``) and ``jax ...``: bench_jax's reference (one thread)
     timed in alternating rounds with offshift, or why there are none."""
     if "jax" in sys.modules:
         return "jax was imported before its XLA_FLAGS could be set"
@@ -519,7 +519,7 @@ def main(argv: list[str] | None = None) -> None:
             t1, tm = 1000 / r1, 1000 / rm
             print(f"{key:<12} {r1:>10.1f} {rm:>11.1f} {t1:>13.2f} {tm:>10.2f} {mm * t1:>10.2f} "
                   f"{tm / t1:>10.2f} {tm / (mm * t1):>11.2f}   [cpu/wall {c1:.2f}, {cm:.2f}; {load()}]")
-            if args.compile:  # BCQ: the whole update as one graph; CQL: its loss helpers
+            if args.compile:  # the whole update as one graph
                 for m, eager, eager_cpu in ((1, r1, r1 / c1), (mm, rm, rm / cm)):
                     rc = ours[f"{key}/compiled/M={m}"] = offshift_rate(algo, preset, m, args.seconds, compile=True)
                     ours_cpu[f"{key}/compiled/M={m}"] = rc / CPU_WALL[0]

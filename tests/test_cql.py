@@ -340,16 +340,53 @@ def test_float64_agent():
     assert metrics["critic_loss"].dtype == torch.float64
 
 
+def updates(agent: cql.CQL, buf, n: int) -> list[dict[str, torch.Tensor]]:
+    return [agent.update(buf.sample(agent.config.batch_size)) for _ in range(n)]
+
+
 @pytest.mark.slow
 def test_compiled_update_matches_eager():
+    """compile=True (the whole update in one graph, a graph each for the BC warm-up and after it)
+    against eager over the switch: parameters, both temperatures and the metrics."""
     data = random_transitions()
-    agents = [cql.make(tiny_config(cql, compile=flag, with_lagrange=True), SPACES, members=2, seed=0)
-              for flag in (False, True)]
-    for agent in agents:
-        run_updates(agent, buffer_for(data, [0.0, 1.0], seed=2), 5)
+    agents = [cql.make(tiny_config(cql, compile=flag, with_lagrange=True, policy_eval_start=2), SPACES,
+                       members=2, seed=0) for flag in (False, True)]
+    metrics = [updates(agent, buffer_for(data, [0.0, 1.0], seed=2), 5) for agent in agents]
+    assert agents[1]._in_graph is not None
+    for ma, mb in zip(*metrics, strict=True):
+        assert ma.keys() == mb.keys()
+        for k in ma:
+            torch.testing.assert_close(ma[k], mb[k], rtol=1e-4, atol=1e-5, msg=k)
     pa, pb = network_params(agents[0]), network_params(agents[1])
     for k in pa:
         torch.testing.assert_close(pa[k], pb[k], rtol=1e-4, atol=1e-5)
+    for name in ("log_alpha", "log_alpha_prime"):
+        torch.testing.assert_close(getattr(agents[0], name), getattr(agents[1], name), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("lagrange", [False, True])
+def test_in_graph_path_without_learned_temperatures(lagrange):
+    """The path compile=True compiles, run eagerly, with alpha fixed at 1 (automatic_entropy_tuning
+    off) and with or without the Lagrange multiplier: the eager path's parameters, metrics and
+    optimizer state; an optimizer the config never steps keeps an empty state on both paths."""
+    data = random_transitions()
+    cfg = tiny_config(cql, automatic_entropy_tuning=False, with_lagrange=lagrange, policy_eval_start=1)
+    agents = [cql.make(cfg, SPACES, members=2, seed=0, dtype=torch.float64) for _ in range(2)]
+    agents[1]._in_graph = agents[1].update_in_graph
+    metrics = [updates(agent, buffer_for(data, [0.0, 1.0], seed=2), 3) for agent in agents]
+    for ma, mb in zip(*metrics, strict=True):
+        assert ma.keys() == mb.keys()
+        for k in ma:
+            torch.testing.assert_close(ma[k], mb[k], rtol=1e-9, atol=1e-10, msg=k)
+    sa, sb = agents[0].state_dict(), agents[1].state_dict()
+    for k in sa["modules"]:
+        for name in sa["modules"][k]:
+            torch.testing.assert_close(sa["modules"][k][name], sb["modules"][k][name], rtol=1e-9, atol=1e-10)
+    for name in ("alpha", "alpha_prime"):
+        a_state, b_state = agents[0]._optimizers()[name].state_dict(), agents[1]._optimizers()[name].state_dict()
+        steps = lambda st: [float(v["step"]) for v in st["state"].values()]  # noqa: E731
+        assert steps(a_state) == steps(b_state) == ([3.0] if name == "alpha_prime" and lagrange else [])
+    assert (agents[1].log_alpha == 0).all()
 
 
 def test_row_slices_change_the_layout_not_the_update(monkeypatch):

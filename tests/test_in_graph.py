@@ -1,6 +1,7 @@
 """The pieces of the whole-update path (``compile=True``): Adam written as tensor ops, and an MLP
-evaluated at given tensors. The update built from them is checked against the independent BCQ
-reference in tests/test_reference_bcq.py, and compiled against eager in tests/test_bcq.py."""
+evaluated at given tensors. The updates built from them are checked against the independent
+references (tests/test_reference_bcq.py, test_reference_cql.py, test_reference_td3.py,
+test_reference_dqn.py), and compiled against eager in the algorithms' own tests."""
 
 from __future__ import annotations
 
@@ -107,6 +108,41 @@ def test_compiled_narrow_layer_is_the_plain_product():
     for c, g, p in zip(c_ps, g_ps, params):
         assert c.shape == p.shape
         torch.testing.assert_close(c, g, rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_narrow_weight_gradient_is_the_plain_product():
+    """C.weight_grad_ accumulates x.mT @ g into its first argument; inside a compiled graph a
+    gradient of fewer than C.MKL_MIN_COLUMNS columns is taken padded: the eager values to rounding,
+    added to what the accumulator held, at one output column and at a wide layer's 20."""
+    g = torch.Generator().manual_seed(4)
+    for out in (1, 20):
+        acc = torch.randn(2, 7, out, generator=g)
+        x, grad = torch.randn(2, 300, 7, generator=g), torch.randn(2, 300, out, generator=g)
+
+        def step(acc, x, grad):
+            return C.weight_grad_(acc.clone(), x, grad)
+
+        want = acc + x.mT @ grad
+        assert torch.equal(step(acc, x, grad), torch.baddbmm(acc, x.mT, grad))  # eager: the plain baddbmm
+        got = torch.compile(step, fullgraph=True, dynamic=False)(acc, x, grad)
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_policy_at_tensors_is_the_policy():
+    """TanhGaussianActor.at: the same (mean, clamped log_std) as the module at its own parameters,
+    and at other tensors those tensors' values (the gradient reaches them, not the module)."""
+    actor = C.TanhGaussianActor(5, 2, (8, 8), 3, seed=0, max_action=2.0)
+    obs = torch.randn(3, 4, 5, generator=torch.Generator().manual_seed(1)) * 30  # some log_std clamped
+    own = [p.detach().clone().requires_grad_() for p in actor.parameters()]
+    for got, want in zip(actor.at(own)(obs), actor(obs), strict=True):
+        assert torch.equal(got, want)
+    mean, log_std = actor.at(own)(obs)
+    (mean.sum() + log_std.sum()).backward()
+    assert all(p.grad is not None for p in own) and all(p.grad is None for p in actor.parameters())
+    scaled = [2.0 * p.detach() for p in actor.parameters()]
+    assert not torch.equal(actor.at(scaled)(obs)[0], actor(obs)[0])
+    assert actor.at(own).max_action == 2.0 and actor.at(own).act_dim == 2
 
 
 def test_each_compiled_update_keeps_graphs_of_its_own(monkeypatch):

@@ -353,19 +353,30 @@ CASES = {
     "lagrange-switch": ("paper", 3, True, 0.7, -1.2, 0.9),
     # Lagrange from update 0 with alpha' above its clamp (exp(14.5) > 1e6): the clamp bites
     "lagrange-clamped": ("paper", 0, False, 0.7, 0.3, 14.5),
+    # Lagrange, switch, learning rates x300 and x30 (below): alpha moves enough in one step that
+    # weighing log pi by the alpha from before its step (not rlkit's stepped one) shows
+    "lagrange-fast": ("paper", 3, True, 0.7, -1.2, 0.9),
 }
+# config fields a case sets beyond the presets' (alpha's and alpha''s lrs follow the actor's and critic's)
+OVERRIDES: dict[str, dict[str, float]] = {"lagrange-fast": {"actor_lr": 3e-2, "critic_lr": 1e-2}}
 
 
+@pytest.mark.parametrize("in_graph", [False, True], ids=["eager", "in-graph"])
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_update_matches_the_rlkit_structured_reference(case):
+def test_update_matches_the_rlkit_structured_reference(case, in_graph):
+    # in-graph: the path compile=True compiles (update_in_graph: the policy's gradient by
+    # torch.func.vjp, the temperatures' in closed form, Adam as tensor ops), run eagerly here
     preset, pes, det, temp, log_alpha0, log_alpha_prime0 = CASES[case]
     cfg = cql.Config(**{
         **cql.PRESETS[preset], "actor_hidden": (16, 16, 16), "critic_hidden": (16, 16, 16), "batch_size": 16,
         "num_random": 4, "policy_eval_start": pes, "deterministic_backup": det, "temperature": temp,
+        **OVERRIDES.get(case, {}),
     })
     assert cfg.automatic_entropy_tuning and cfg.network_init == "rlkit"
     shifts = [0.0, 8.0]  # two members: each has its own reference, both see the same batches and noise
     agent = cql.make(cfg, SPACES, members=len(shifts), seed=3, dtype=torch.float64)
+    if in_graph:
+        agent._in_graph = agent.update_in_graph
     with torch.no_grad():
         agent.log_alpha.fill_(log_alpha0)
         agent.log_alpha_prime.fill_(log_alpha_prime0)

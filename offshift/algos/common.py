@@ -30,7 +30,7 @@ import math
 import types
 import weakref
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import torch
 import torch.nn.functional as F
@@ -226,6 +226,16 @@ def mlp_forward(
     return x
 
 
+def weight_grad_(acc: torch.Tensor, x: torch.Tensor, grad_out: torch.Tensor) -> torch.Tensor:
+    """``acc += x.mT @ grad_out`` (``[M, in, out]``): a layer's weight gradient, accumulated. Inside
+    a compiled graph a layer with fewer than :data:`MKL_MIN_COLUMNS` outputs takes the product
+    with ``grad_out`` padded by zero columns (the slow fallback otherwise, as in :func:`affine`)."""
+    out = grad_out.shape[-1]
+    if out < MKL_MIN_COLUMNS and torch.compiler.is_compiling():
+        return acc.add_(torch.bmm(x.mT, F.pad(grad_out, (0, MKL_MIN_COLUMNS - out)))[..., :out])
+    return acc.baddbmm_(x.mT, grad_out)
+
+
 def input_grad(grad_out: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """``grad_out [M, R, out] @ weight[M, in, out].mT``: a layer's gradient with respect to its input.
 
@@ -302,6 +312,21 @@ class TanhGaussianActor(nn.Module):
         out = mlp_forward(self.net, obs)
         mean, log_std = out.split(self.act_dim, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def at(self, tensors: Sequence[torch.Tensor]) -> TanhGaussianActor:
+        """This policy at other parameter values (``tensors`` in ``parameters()`` order), as
+        :meth:`VectorizedMLP.at`: what ``torch.func`` differentiates in a whole-update graph."""
+        return cast(TanhGaussianActor, _ActorAt(self.net.at(tensors), self.act_dim, self.max_action))
+
+
+class _ActorAt:
+    """See :meth:`TanhGaussianActor.at`: a plain object with the attributes its forward reads."""
+
+    def __init__(self, net: VectorizedMLP, act_dim: int, max_action: float) -> None:
+        self.net, self.act_dim, self.max_action = net, act_dim, max_action
+
+    def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return TanhGaussianActor.forward(self, obs)  # type: ignore[arg-type]
 
 
 def log_one_minus_tanh_sq(u: torch.Tensor) -> torch.Tensor:

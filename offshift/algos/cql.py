@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -132,8 +133,8 @@ class Config:
     deterministic_backup: bool = True
     """No entropy term in the TD target (A-launch:163, 174: --deterministic_backup default "True")."""
     compile: bool = False
-    """Run the policy's loss helpers through torch.compile (same results as eager to float
-    tolerance); the critic's terms, whose gradient critic_terms writes out, stay eager."""
+    """Compile the whole update, losses, gradients, optimizer steps and target update, into one
+    torch.compile graph (``CQL.update_in_graph``; the same results as eager to float tolerance)."""
 
     def __post_init__(self) -> None:
         C.check_hidden("actor_hidden", self.actor_hidden)
@@ -297,7 +298,7 @@ def critic_terms(
             inputs = []
             for i, (w, bias) in enumerate(zip(weights, biases)):
                 inputs.append(h)
-                h = torch.baddbmm(bias, h, w)
+                h = C.affine(bias, h, w)
                 if i < len(layers) - 1:
                     h = h.relu_()
             q = h.view(2, m, s, rows)
@@ -312,7 +313,7 @@ def critic_terms(
             g = grad_q.view(2 * m, s * rows, 1)
             for i in reversed(range(len(layers))):
                 x = inputs[i]
-                grad_w[i].baddbmm_(x.mT, g)
+                C.weight_grad_(grad_w[i], x, g)
                 grad_b[i].add_(g.sum(1, keepdim=True))
                 if i > 0:  # through the ReLU: x is its output, positive where it passed
                     g = torch.ops.aten.threshold_backward(C.input_grad(g, weights[i]), x, 0)
@@ -361,21 +362,38 @@ class CQL:
         self.act_generator = C.seeded_generator(seed, C.STREAM_ACT, device)
         self.num_updates = 0
 
-        self._policy_terms = C.maybe_compile(policy_terms, cfg.compile)
-        self._next_policy_terms = C.maybe_compile(next_policy_terms, cfg.compile)
+        self._in_graph = C.compile_whole(self.update_in_graph) if cfg.compile else None
 
     # -- training -----------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg, m = self.config, self.members
-        obs, actions, rewards, next_obs, not_done = C.batch_tensors(batch, self.dtype, self.device, m)
-        b, k, g, a_dim = obs.shape[0], cfg.num_random, self.generator, self.act_dim
+        cast = C.batch_cast(batch, self.dtype, self.device, m)
+        b, k, g, a_dim, like = cast[0].shape[0], cfg.num_random, self.generator, self.act_dim, cast[0]
         # All noise of this update, [B, ...], shared by every member (common random numbers).
-        eps_obs = C.randn((b, 1 + k, a_dim), g, obs)  # a~ for the policy loss, then K CQL samples at s
-        eps_next = C.randn((b, 1 + k, a_dim), g, obs)  # a' for the target, then K CQL samples at s'
-        random_actions = C.uniform((b, k, a_dim), -self.max_action, self.max_action, g, obs)
+        eps_obs = C.randn((b, 1 + k, a_dim), g, like)  # a~ for the policy loss, then K CQL samples at s
+        eps_next = C.randn((b, 1 + k, a_dim), g, like)  # a' for the target, then K CQL samples at s'
+        random_actions = C.uniform((b, k, a_dim), -self.max_action, self.max_action, g, like)
         bc = self.num_updates < cfg.policy_eval_start  # rlkit counts from 1: one update's difference
+        if self._in_graph is not None:
+            # the temperatures' optimizers only where they step (eager leaves the others' state empty)
+            used = (True, True, cfg.automatic_entropy_tuning, cfg.with_lagrange)
+            optimizers = (self.actor_optimizer, self.critic_optimizer, self.alpha_optimizer, self.alpha_prime_optimizer)
+            adams = tuple(C.adam_tensors(o) if u else None for o, u in zip(optimizers, used, strict=True))
+            metrics = self._in_graph(adams, bc, *cast, eps_obs, eps_next, random_actions)
+        else:
+            obs, actions, rewards, next_obs, not_done = C.batch_arrange(*cast)
+            metrics = self._update_eager(bc, obs, actions, rewards, next_obs, not_done, eps_obs, eps_next,
+                                         random_actions)
+        self.num_updates += 1
+        return metrics
 
-        log_pi, value, curr_actions, curr_log_pi, mean = self._policy_terms(
+    def _update_eager(
+        self, bc: bool, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
+        not_done: torch.Tensor, eps_obs: torch.Tensor, eps_next: torch.Tensor, random_actions: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """Steps 1-4 with autograd and the torch optimizers."""
+        cfg, m = self.config, self.members
+        log_pi, value, curr_actions, curr_log_pi, mean = policy_terms(
             self.actor, self.critic, obs, actions, eps_obs, bc=bc
         )
 
@@ -394,29 +412,18 @@ class CQL:
         actor_loss = (alpha[:, None] * log_pi - value).mean(-1)  # [M]
 
         # 3. critic losses
-        with torch.no_grad():
-            target_q, next_log_pi, next_actions, next_sample_log_pi = self._next_policy_terms(
-                self.actor, self.critic_target, next_obs, eps_next
-            )
-            if not cfg.deterministic_backup:
-                target_q = target_q - alpha[:, None] * next_log_pi
-            target = rewards + not_done * cfg.gamma * target_q  # [M, B]
-        gap_weight = torch.full((m,), cfg.min_q_weight, device=self.device, dtype=self.dtype)
-        if cfg.with_lagrange:
-            alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)  # [M]
-            gap_weight = gap_weight * alpha_prime.detach()  # the pre-step alpha', as in rlkit
-        td, gap, q_data, critic_grads = critic_terms(
-            self.critic, obs, actions, target, random_actions, self.random_log_density,
-            curr_actions, curr_log_pi, next_actions, next_sample_log_pi, temperature=cfg.temperature,
-            gap_weight=gap_weight,
+        alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6) if cfg.with_lagrange else None  # [M]
+        target, td, gap, q_data, critic_grads = self._critic_terms(
+            alpha, alpha_prime, obs, actions, rewards, next_obs, not_done, eps_next, random_actions, curr_actions,
+            curr_log_pi,
         )
         cql = cfg.min_q_weight * gap  # [2, M]
-        if cfg.with_lagrange:
+        if alpha_prime is not None:
             alpha_prime_loss = -0.5 * (alpha_prime * (cql.detach() - cfg.lagrange_thresh).sum(0))  # [M]
             self.alpha_prime_optimizer.zero_grad(set_to_none=True)
             alpha_prime_loss.sum().backward()
             self.alpha_prime_optimizer.step()
-            cql = alpha_prime.detach() * (cql - cfg.lagrange_thresh)  # the pre-step alpha', as in rlkit
+            cql = self._lagrange_term(cql, alpha_prime)
         critic_loss = (td + cql).sum(0)  # [M]: L_1 + L_2 per member
 
         self.actor_optimizer.zero_grad(set_to_none=True)
@@ -428,10 +435,111 @@ class CQL:
             param.grad = grad  # the gradient of critic_loss.sum(), from critic_terms
         self.critic_optimizer.step()
 
-        # 4. targets
-        soft_update(self.critic_target, self.critic, cfg.tau)
-        self.num_updates += 1
+        self._soft_update_targets()  # 4. targets
+        return self._metrics(bc, critic_loss, td, gap, cql, actor_loss, q_data, target, log_pi, alpha, alpha_loss,
+                             alpha_prime)
 
+    def _critic_terms(
+        self, alpha: torch.Tensor, alpha_prime: torch.Tensor | None, obs: torch.Tensor, actions: torch.Tensor,
+        rewards: torch.Tensor, next_obs: torch.Tensor, not_done: torch.Tensor, eps_next: torch.Tensor,
+        random_actions: torch.Tensor, curr_actions: torch.Tensor, curr_log_pi: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """Step 3's ``(target [M,B], td, gap, q_data, gradients)`` (:func:`critic_terms`) at the
+        update's starting parameters; ``alpha'`` (None: no Lagrange version) as it was before its step."""
+        cfg = self.config
+        with torch.no_grad():
+            target_q, next_log_pi, next_actions, next_sample_log_pi = next_policy_terms(
+                self.actor, self.critic_target, next_obs, eps_next
+            )
+            if not cfg.deterministic_backup:
+                target_q = target_q - alpha[:, None] * next_log_pi
+            target = rewards + not_done * cfg.gamma * target_q  # [M, B]
+        gap_weight = torch.full((self.members,), cfg.min_q_weight, device=obs.device, dtype=obs.dtype)
+        if alpha_prime is not None:
+            gap_weight = gap_weight * alpha_prime.detach()  # the pre-step alpha', as in rlkit
+        td, gap, q_data, grads = critic_terms(
+            self.critic, obs, actions, target, random_actions, self.random_log_density,
+            curr_actions, curr_log_pi, next_actions, next_sample_log_pi, temperature=cfg.temperature,
+            gap_weight=gap_weight,
+        )
+        return target, td, gap, q_data, grads
+
+    def _lagrange_term(self, cql: torch.Tensor, alpha_prime: torch.Tensor) -> torch.Tensor:
+        """The Lagrange version's regulariser ``alpha'*(w*gap - tau)``, with the pre-step alpha' (as in rlkit)."""
+        return alpha_prime.detach() * (cql - self.config.lagrange_thresh)
+
+    def _soft_update_targets(self) -> None:
+        soft_update(self.critic_target, self.critic, self.config.tau)
+
+    @torch.no_grad()
+    def update_in_graph(self, adams: Sequence[C.AdamTensors | None], bc: bool, *cast_and_noise: torch.Tensor,
+                        ) -> dict[str, torch.Tensor]:
+        """The whole update as one function of tensors, which ``compile=True`` compiles: from
+        :func:`C.batch_cast`'s tensors and the noise ``(eps_obs, eps_next, random_actions)`` to
+        the metrics. ``adams``: :func:`C.adam_tensors` of the actor's, the critic's, alpha's and
+        alpha''s optimizers (None for a temperature the config does not learn).
+
+        The losses are :meth:`_update_eager`'s. The policy's gradient comes from
+        ``torch.func.vjp``, its cotangent holding the alpha just stepped (as in rlkit); the
+        critic's from :func:`critic_terms`; the two temperatures' in closed form; every step is
+        :func:`C.adam_step_`. Eager, it computes what the eager path computes to float
+        tolerance (tests/test_reference_cql.py); only ``compile=True`` takes it."""
+        cfg, m = self.config, self.members
+        actor_adam, critic_adam, alpha_adam, alpha_prime_adam = adams
+        assert actor_adam is not None and critic_adam is not None
+        *cast, eps_obs, eps_next, random_actions = cast_and_noise
+        obs, actions, rewards, next_obs, not_done = C.batch_arrange(*cast)
+        b = obs.shape[0]
+
+        def policy(ps: list[torch.Tensor]) -> tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, ...]]:
+            log_pi, value, samples, sample_log_pi, _ = policy_terms(
+                self.actor.at(ps), self.critic, obs, actions, eps_obs, bc=bc
+            )
+            return (log_pi, value), (samples, sample_log_pi)
+
+        (log_pi, value), policy_vjp, (curr_actions, curr_log_pi) = torch.func.vjp(  # type: ignore[misc]
+            policy, actor_adam.params, has_aux=True
+        )  # torch's stub omits has_aux's third value
+        # 1. alpha: d/dlog_alpha of -(log_alpha * mean(log_pi + H)) is -mean(log_pi + H)
+        if alpha_adam is not None:
+            entropy_term = (log_pi + self.target_entropy).mean(-1)  # [M]
+            alpha_loss = -(self.log_alpha * entropy_term)
+            C.adam_step_(alpha_adam, [-entropy_term])
+            alpha = self.log_alpha.exp()
+        else:
+            alpha_loss = torch.zeros(m, device=obs.device, dtype=obs.dtype)
+            alpha = torch.ones(m, device=obs.device, dtype=obs.dtype)
+        # 2. policy loss mean_b(alpha*log_pi - value): its cotangents alpha/B and -1/B
+        actor_loss = (alpha[:, None] * log_pi - value).mean(-1)  # [M]
+        (actor_grads,) = policy_vjp((alpha[:, None].expand(m, b) / b, torch.full_like(value, -1.0 / b)))
+        # 3. critics
+        alpha_prime = exp_alpha_prime = None
+        if alpha_prime_adam is not None:
+            exp_alpha_prime = self.log_alpha_prime.exp()
+            alpha_prime = exp_alpha_prime.clamp(0.0, 1e6)  # [M], pre-step
+        target, td, gap, q_data, critic_grads = self._critic_terms(
+            alpha, alpha_prime, obs, actions, rewards, next_obs, not_done, eps_next, random_actions, curr_actions,
+            curr_log_pi,
+        )
+        cql = cfg.min_q_weight * gap  # [2, M]
+        if alpha_prime_adam is not None and alpha_prime is not None and exp_alpha_prime is not None:
+            # d/dlog_alpha' of -alpha'*excess/2 with alpha' = clamp(exp(log_alpha'), 0, 1e6)
+            excess = (cql - cfg.lagrange_thresh).sum(0)  # [M]
+            grad = torch.where(exp_alpha_prime <= 1e6, -0.5 * excess * exp_alpha_prime, 0.0)
+            C.adam_step_(alpha_prime_adam, [grad])
+            cql = self._lagrange_term(cql, alpha_prime)
+        critic_loss = (td + cql).sum(0)  # [M]
+        C.adam_step_(actor_adam, actor_grads)
+        C.adam_step_(critic_adam, critic_grads)
+        self._soft_update_targets()  # 4. targets
+        return self._metrics(bc, critic_loss, td, gap, cql, actor_loss, q_data, target, log_pi, alpha, alpha_loss,
+                             alpha_prime)
+
+    def _metrics(self, bc: bool, critic_loss: torch.Tensor, td: torch.Tensor, gap: torch.Tensor, cql: torch.Tensor,
+                 actor_loss: torch.Tensor, q_data: torch.Tensor, target: torch.Tensor, log_pi: torch.Tensor,
+                 alpha: torch.Tensor, alpha_loss: torch.Tensor, alpha_prime: torch.Tensor | None,
+                 ) -> dict[str, torch.Tensor]:
+        m = self.members
         metrics = {
             "critic_loss": critic_loss.detach() / 2,
             "td_loss": td.detach().mean(0),
@@ -445,7 +553,7 @@ class CQL:
             "alpha_loss": alpha_loss.detach(),
             "bc": torch.full((m,), float(bc), device=self.device, dtype=self.dtype),
         }
-        if cfg.with_lagrange:
+        if alpha_prime is not None:
             metrics["alpha_prime"] = alpha_prime.detach()
         return metrics
 
