@@ -145,6 +145,19 @@ def test_policy_at_tensors_is_the_policy():
     assert actor.at(own).max_action == 2.0 and actor.at(own).act_dim == 2
 
 
+def test_a_compiled_graph_caps_its_row_slices():
+    """Eager cuts rows into as many cache-sized slices as they need; a compiled graph, which
+    unrolls one block of ops per slice, into at most C.GRAPH_MAX_SLICES (larger) ones."""
+    cpu = torch.device("cpu")
+
+    def scaled(x):
+        return x * C.num_slices(1000, C.CPU_SLICE_BYTES, cpu)
+
+    assert C.num_slices(1000, C.CPU_SLICE_BYTES, cpu) == 1000 > C.GRAPH_MAX_SLICES
+    assert C.num_slices(3, C.CPU_SLICE_BYTES // 2, cpu) == 2
+    assert torch.compile(scaled, fullgraph=True, dynamic=False)(torch.ones(1)).item() == C.GRAPH_MAX_SLICES
+
+
 def test_each_compiled_update_keeps_graphs_of_its_own(monkeypatch):
     """C.compile_whole gives every function it compiles a dynamo cache of its own: agents of other
     configurations in one process (a sweep worker's successive jobs) never share the per-code

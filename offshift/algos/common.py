@@ -273,11 +273,22 @@ def twin_q(critic: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, **kw
 CPU_SLICE_BYTES = 1 << 20
 
 
+# Inside a compiled graph every slice is its own block of ops (torch.compile unrolls the loop),
+# and the cold compile grows with their number: CQL small, compile=True, one core, 2026-12-23:
+# 72-80 s at M = 2 (8 slices), 186-210 s at M = 6 (24); at the paper preset and M = 6 (93
+# slices) the C++ compiler alone was still running after 18 CPU-minutes. So a graph cuts its rows into
+# at most this many slices, larger ones where the activations are bigger (CQL paper M = 6:
+# 24 of ~4 MiB).
+GRAPH_MAX_SLICES = 24
+
+
 def num_slices(rows: int, bytes_per_row: int, device: torch.device) -> int:
-    """How many slices to cut ``rows`` into on CPU (always 1 on accelerators)."""
+    """How many slices to cut ``rows`` into on CPU (always 1 on accelerators; at most
+    :data:`GRAPH_MAX_SLICES` inside a compiled graph)."""
     if device.type != "cpu":
         return 1
-    return max(1, min(rows, math.ceil(rows * bytes_per_row / CPU_SLICE_BYTES)))
+    n = max(1, min(rows, math.ceil(rows * bytes_per_row / CPU_SLICE_BYTES)))
+    return min(n, GRAPH_MAX_SLICES) if torch.compiler.is_compiling() else n
 
 
 def add_init_offsets(critic: VectorizedMLP, init_offsets: torch.Tensor | None) -> None:

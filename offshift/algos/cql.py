@@ -61,7 +61,9 @@ both critics of every member score all ``1 + 3*num_random`` actions per state in
 batched forward (on CPU cut into a few cache-sized slices of the states), and the critic
 loss's gradient is written out and back-propagated slice by slice while the slice is in
 cache (``critic_terms``; checked against autograd in the tests); the policy's dQ/da is taken
-through detached critic weights.
+through detached critic weights. ``compile=True`` runs the whole update, optimizer steps and
+target update included, as one ``torch.compile`` graph (``CQL.update_in_graph``): the same
+results to float tolerance, not bit for bit, so it is off by default.
 
 Shift invariance (the ``--shift-via init`` test): in absorbing terminal mode ``Q -> Q + c``
 changes neither the TD errors, nor the logsumexp gap ``logsumexp(Q + c) - (Q + c)``, nor
