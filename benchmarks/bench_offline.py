@@ -20,7 +20,9 @@ minibatch so that only the update is timed, for offshift and d3rlpy alike):
 5. the JAX reference of ``bench_jax.py`` (when jax is importable: a benchmark-only extra,
    ``pip install jax jaxlib``) at the small preset, side by side, and offshift's ratio to it;
 6. d3rlpy's updates/s at identical hyper-parameters and the speed-up, when d3rlpy can be
-   imported here or by ``--d3rlpy-python`` (or $D3RLPY_PYTHON): d3rlpy is never a dependency
+   imported here (then timed in ``--d3rlpy-rounds`` rounds alternating with offshift, M = 1,
+   medians) or by ``--d3rlpy-python`` (or $D3RLPY_PYTHON; then after offshift, in another
+   process, so not paired): d3rlpy is never a dependency
    of offshift; install it in a separate venv, e.g.
    ``python3 -m venv /work/bench-venv && /work/bench-venv/bin/pip install torch==2.13.0 d3rlpy``,
    or into this venv without touching its torch: ``pip install --no-deps d3rlpy==2.8.1 &&
@@ -45,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -213,6 +216,11 @@ def batches(batch_size: int, members: int, n: int = 8):
     ]
 
 
+def offshift_step(agent: Any, data: list[Any]) -> Callable[[int], Any]:
+    """The timed call: update ``i`` on pre-sampled minibatch ``i mod len(data)``."""
+    return lambda i: agent.update(data[i % len(data)])
+
+
 def offshift_rate(algo: str, preset: str, members: int, seconds: float, compile: bool = False,
                   device: str = "cpu") -> float:
     import dataclasses
@@ -229,7 +237,7 @@ def offshift_rate(algo: str, preset: str, members: int, seconds: float, compile:
                                       if isinstance(getattr(b, f.name), torch.Tensor)})
             for b in batches(cfg.batch_size, members)]
     if device == "cpu":
-        return rate(lambda i: agent.update(data[i % len(data)]), seconds)
+        return rate(offshift_step(agent, data), seconds)
 
     def step(i: int) -> None:  # an accelerator runs asynchronously: every 20th update waits for it
         agent.update(data[i % len(data)])
@@ -344,6 +352,11 @@ def jax_rates(members: list[int], seconds: float, variant: str, rounds: int,
 
 # -- d3rlpy (runs wherever d3rlpy is importable; imports nothing from offshift) ----------------
 def d3rlpy_rate(algo: str, preset: str, seconds: float) -> float:
+    return rate(d3rlpy_step(algo, preset), seconds)
+
+
+def d3rlpy_step(algo: str, preset: str) -> Callable[[int], Any]:
+    """d3rlpy's update at offshift's hyper-parameters on pre-sampled minibatches, as a timed call."""
     import d3rlpy
     import torch
     from d3rlpy.models.encoders import VectorEncoderFactory
@@ -387,7 +400,33 @@ def d3rlpy_rate(algo: str, preset: str, seconds: float) -> float:
         )
         for _ in range(8)
     ]
-    return rate(lambda i: algo_obj.impl.update(data[i % len(data)], i), seconds)
+    return lambda i: algo_obj.impl.update(data[i % len(data)], i)
+
+
+def paired_d3rlpy(args: argparse.Namespace) -> dict[str, dict[str, float]]:
+    """With d3rlpy importable here: ``{"bcq/paper": {"offshift": ups, "offshift compiled": ups,
+    "d3rlpy": ups}, ...}``, medians of ``--d3rlpy-rounds`` rounds that alternate the three (M = 1),
+    so that a drift of the host's speed falls on every side alike."""
+    from offshift.algos.registry import Spaces
+
+    spaces = Spaces(obs_shape=(OBS_DIM,), discrete=False, action_dim=ACT_DIM, action_low=(-1.0,) * ACT_DIM,
+                    action_high=(1.0,) * ACT_DIM)
+    out = {}
+    for key in (f"{a}/{p}" for a in ("bcq", "cql") for p in args.presets.split(",")):
+        algo, preset = key.split("/")
+        steps = {}
+        for name, compile in (("offshift", False), ("offshift compiled", True))[: 1 + args.compile]:
+            mod, cfg = offshift_config(algo, preset, compile)
+            steps[name] = offshift_step(mod.make(cfg, spaces, members=1, seed=0), batches(cfg.batch_size, 1))
+        steps["d3rlpy"] = d3rlpy_step(algo, preset)
+        rounds: dict[str, list[float]] = {k: [] for k in steps}
+        for _ in range(args.d3rlpy_rounds):
+            for k, step in steps.items():
+                rounds[k].append(rate(step, args.seconds))
+        out[key] = {k: statistics.median(v) for k, v in rounds.items()}
+        print(f"  {key:<12} " + "   ".join(f"{k} {min(v):.1f}-{max(v):.1f}" for k, v in rounds.items())
+              + f" upd/s over the rounds   [{load()}]", flush=True)
+    return out
 
 
 def d3rlpy_rates(args: argparse.Namespace) -> dict[str, float] | str:
@@ -453,6 +492,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--jax-rounds", type=int, default=3, help="alternating rounds of offshift and JAX (median)")
     p.add_argument("--skip-d3rlpy", action="store_true")
     p.add_argument("--d3rlpy-python", default=None, help="python of a venv with d3rlpy (else $D3RLPY_PYTHON)")
+    p.add_argument("--d3rlpy-rounds", type=int, default=3,
+                   help="alternating rounds of offshift and d3rlpy when d3rlpy is importable here (median)")
     p.add_argument("--d3rlpy-worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--no-pin", action="store_true", help="with --threads 1, do not pin the process to one CPU")
     p.add_argument("--device", default="cpu", help="cuda: only the updates/s table, on the GPU")
@@ -567,7 +608,20 @@ def main(argv: list[str] | None = None) -> None:
     if args.skip_d3rlpy:
         print("d3rlpy comparison skipped (--skip-d3rlpy)")
         return
-    theirs = d3rlpy_rates(args)
+    try:
+        import d3rlpy  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        print(f"d3rlpy {d3rlpy.__version__} at identical hyper-parameters (same nets, batch, 10 sampled actions; "
+              f"CQL with Lagrange, as offshift's presets), M = 1, {args.d3rlpy_rounds} alternating rounds "
+              "with offshift (medians):")
+        for key, med in paired_d3rlpy(args).items():
+            print(f"  {key:<12} d3rlpy {med['d3rlpy']:7.1f} upd/s   "
+                  + "   ".join(f"{k} {v:7.1f} (x{v / med['d3rlpy']:.2f})" for k, v in med.items() if k != "d3rlpy"))
+        print(f"  [{load()}]")
+        return
+    theirs = d3rlpy_rates(args)  # another venv's d3rlpy, timed after offshift (not paired)
     if isinstance(theirs, str):
         print(f"d3rlpy comparison skipped: {theirs}")
         return
