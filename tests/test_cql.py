@@ -345,23 +345,37 @@ def updates(agent: cql.CQL, buf, n: int) -> list[dict[str, torch.Tensor]]:
 
 
 @pytest.mark.slow
-def test_compiled_update_matches_eager():
+def test_compiled_update_matches_eager_and_resumes():
     """compile=True (the whole update in one graph, a graph each for the BC warm-up and after it)
-    against eager over the switch: parameters, both temperatures and the metrics."""
+    against eager over the switch: the metrics and every tensor of the state (networks, targets,
+    both temperatures, every Adam moment) to float tolerance, the step counts exact; a compiled
+    agent resumed from a checkpoint continues bit for bit."""
     data = random_transitions()
     agents = [cql.make(tiny_config(cql, compile=flag, with_lagrange=True, policy_eval_start=2), SPACES,
                        members=2, seed=0) for flag in (False, True)]
-    metrics = [updates(agent, buffer_for(data, [0.0, 1.0], seed=2), 5) for agent in agents]
+    buffers = [buffer_for(data, [0.0, 1.0], seed=2) for _ in agents]
+    metrics = [updates(agent, buf, 5) for agent, buf in zip(agents, buffers, strict=True)]
     assert agents[1]._in_graph is not None
     for ma, mb in zip(*metrics, strict=True):
         assert ma.keys() == mb.keys()
         for k in ma:
             torch.testing.assert_close(ma[k], mb[k], rtol=1e-4, atol=1e-5, msg=k)
-    pa, pb = network_params(agents[0]), network_params(agents[1])
-    for k in pa:
-        torch.testing.assert_close(pa[k], pb[k], rtol=1e-4, atol=1e-5)
-    for name in ("log_alpha", "log_alpha_prime"):
-        torch.testing.assert_close(getattr(agents[0], name), getattr(agents[1], name), rtol=1e-4, atol=1e-6)
+    sa, sb = snapshot(agents[0]), snapshot(agents[1])
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        if k.endswith("/step"):
+            assert torch.equal(sa[k], sb[k]), k
+        else:
+            torch.testing.assert_close(sa[k], sb[k], rtol=1e-4, atol=1e-5, msg=k)
+
+    resumed = cql.make(agents[1].config, SPACES, members=2, seed=99)
+    resumed.load_state_dict(roundtrip(agents[1].state_dict()))
+    buf = buffer_for(data, [0.0, 1.0], seed=0)
+    buf.load_state_dict(buffers[1].state_dict(include_data=False))
+    updates(agents[1], buffers[1], 3)
+    updates(resumed, buf, 3)
+    sa, sb = snapshot(agents[1]), snapshot(resumed)
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
 @pytest.mark.parametrize("lagrange", [False, True])
