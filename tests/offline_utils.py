@@ -100,6 +100,19 @@ def assert_states_equal(a: Any, b: Any) -> None:
         assert torch.equal(sa[k], sb[k]), k
 
 
+def assert_resumed_agent_continues(agent: Any, buf: Buffer, fresh: Any, data: Transitions, shifts: list[float],
+                                   n: int = 3) -> None:
+    """``fresh`` (an agent of other seed) loaded from ``agent``'s checkpoint, and a buffer of
+    ``data`` and ``shifts`` from ``buf``'s sampling state: ``n`` more updates of each leave the
+    two agents' states equal bit for bit."""
+    fresh.load_state_dict(roundtrip(agent.state_dict()))
+    resumed_buf = buffer_for(data, shifts, seed=0)
+    resumed_buf.load_state_dict(buf.state_dict(include_data=False))
+    run_updates(agent, buf, n)
+    run_updates(fresh, resumed_buf, n)
+    assert_states_equal(agent, fresh)
+
+
 def network_params(agent: Any) -> dict[str, torch.Tensor]:
     return {k: v for k, v in snapshot(agent).items() if k.startswith("/modules/") or k.startswith("/log_alpha")}
 

@@ -15,7 +15,9 @@ from offshift.nets import VectorizedMLP
 
 from offline_utils import (
     SPACES,
+    assert_resumed_agent_continues,
     assert_same_seed_is_bitwise_deterministic,
+    assert_states_close,
     buffer_for,
     network_params,
     random_transitions,
@@ -177,19 +179,7 @@ def test_compiled_update_matches_eager_and_resumes():
     buffers = [buffer_for(data, [0.0, 1.0], seed=2) for _ in agents]
     for agent, buf in zip(agents, buffers, strict=True):
         run_updates(agent, buf, 5)
-    sa, sb = snapshot(agents[0]), snapshot(agents[1])
-    assert sa.keys() == sb.keys()
-    for k in sa:
-        if k.endswith("/step"):
-            assert torch.equal(sa[k], sb[k]), k
-        else:
-            torch.testing.assert_close(sa[k], sb[k], rtol=1e-4, atol=1e-5, msg=k)
+    assert_states_close(agents[0], agents[1])
 
     resumed = bcq.make(tiny_config(bcq, compile=True), SPACES, members=2, seed=99)
-    resumed.load_state_dict(roundtrip(agents[1].state_dict()))
-    buf = buffer_for(data, [0.0, 1.0], seed=0)
-    buf.load_state_dict(buffers[1].state_dict(include_data=False))
-    run_updates(agents[1], buffers[1], 3)
-    run_updates(resumed, buf, 3)
-    sa, sb = snapshot(agents[1]), snapshot(resumed)
-    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert_resumed_agent_continues(agents[1], buffers[1], resumed, data, [0.0, 1.0])

@@ -18,7 +18,9 @@ from offshift.errors import ConfigError
 
 from offline_utils import (
     SPACES,
+    assert_resumed_agent_continues,
     assert_same_seed_is_bitwise_deterministic,
+    assert_states_close,
     buffer_for,
     network_params,
     random_transitions,
@@ -360,22 +362,10 @@ def test_compiled_update_matches_eager_and_resumes():
         assert ma.keys() == mb.keys()
         for k in ma:
             torch.testing.assert_close(ma[k], mb[k], rtol=1e-4, atol=1e-5, msg=k)
-    sa, sb = snapshot(agents[0]), snapshot(agents[1])
-    assert sa.keys() == sb.keys()
-    for k in sa:
-        if k.endswith("/step"):
-            assert torch.equal(sa[k], sb[k]), k
-        else:
-            torch.testing.assert_close(sa[k], sb[k], rtol=1e-4, atol=1e-5, msg=k)
+    assert_states_close(agents[0], agents[1])
 
     resumed = cql.make(agents[1].config, SPACES, members=2, seed=99)
-    resumed.load_state_dict(roundtrip(agents[1].state_dict()))
-    buf = buffer_for(data, [0.0, 1.0], seed=0)
-    buf.load_state_dict(buffers[1].state_dict(include_data=False))
-    updates(agents[1], buffers[1], 3)
-    updates(resumed, buf, 3)
-    sa, sb = snapshot(agents[1]), snapshot(resumed)
-    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert_resumed_agent_continues(agents[1], buffers[1], resumed, data, [0.0, 1.0])
 
 
 @pytest.mark.parametrize("lagrange", [False, True])
