@@ -190,11 +190,19 @@ def make_twin_critic(
 MKL_MIN_COLUMNS = 16
 
 
+def _narrow_pad(out: int) -> tuple[int, int] | None:
+    """The zero columns (``F.pad`` widths) that bring a product of ``out`` columns to
+    :data:`MKL_MIN_COLUMNS` inside a compiled graph; None outside one or for a wide product."""
+    if out < MKL_MIN_COLUMNS and torch.compiler.is_compiling():
+        return (0, MKL_MIN_COLUMNS - out)
+    return None
+
+
 def affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``baddbmm(b, x, w)``: ``[M, R, in] @ [M, in, out] + b``; see :data:`MKL_MIN_COLUMNS`."""
     out = w.shape[-1]
-    if out < MKL_MIN_COLUMNS and torch.compiler.is_compiling():
-        pad = (0, MKL_MIN_COLUMNS - out)
+    pad = _narrow_pad(out)
+    if pad is not None:
         return torch.baddbmm(F.pad(b, pad), x, F.pad(w, pad))[..., :out]
     return torch.baddbmm(b, x, w)
 
@@ -231,8 +239,9 @@ def weight_grad_(acc: torch.Tensor, x: torch.Tensor, grad_out: torch.Tensor) -> 
     a compiled graph a layer with fewer than :data:`MKL_MIN_COLUMNS` outputs takes the product
     with ``grad_out`` padded by zero columns (the slow fallback otherwise, as in :func:`affine`)."""
     out = grad_out.shape[-1]
-    if out < MKL_MIN_COLUMNS and torch.compiler.is_compiling():
-        return acc.add_(torch.bmm(x.mT, F.pad(grad_out, (0, MKL_MIN_COLUMNS - out)))[..., :out])
+    pad = _narrow_pad(out)
+    if pad is not None:
+        return acc.add_(torch.bmm(x.mT, F.pad(grad_out, pad))[..., :out])
     return acc.baddbmm_(x.mT, grad_out)
 
 
