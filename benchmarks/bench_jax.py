@@ -594,14 +594,7 @@ class Meter:
 
 
 def offshift_meter(algo: str, members: int, compile: bool = False) -> Meter:
-    from offshift.algos.registry import Spaces
-
-    mod, cfg = BO.offshift_config(algo, "small", compile)
-    spaces = Spaces(obs_shape=(OBS_DIM,), discrete=False, action_dim=ACT_DIM, action_low=(-1.0,) * ACT_DIM,
-                    action_high=(1.0,) * ACT_DIM)
-    agent = mod.make(cfg, spaces, members=members, seed=0)
-    data = BO.batches(cfg.batch_size, members)
-    return Meter(lambda i: agent.update(data[i % len(data)]))
+    return Meter(BO.offshift_step(*BO.offshift_agent(algo, "small", members, compile)))
 
 
 def jax_meter(algo: str, members: int, variant: str = "c1") -> Meter:

@@ -216,13 +216,9 @@ def batches(batch_size: int, members: int, n: int = 8):
     ]
 
 
-def offshift_step(agent: Any, data: list[Any]) -> Callable[[int], Any]:
-    """The timed call: update ``i`` on pre-sampled minibatch ``i mod len(data)``."""
-    return lambda i: agent.update(data[i % len(data)])
-
-
-def offshift_rate(algo: str, preset: str, members: int, seconds: float, compile: bool = False,
-                  device: str = "cpu") -> float:
+def offshift_agent(algo: str, preset: str, members: int, compile: bool = False,
+                   device: str = "cpu") -> tuple[Any, list[Any]]:
+    """An offshift agent on Hopper-sized spaces and its pre-sampled minibatches (:func:`batches`) on ``device``."""
     import dataclasses
 
     import torch
@@ -236,6 +232,19 @@ def offshift_rate(algo: str, preset: str, members: int, seconds: float, compile:
     data = [dataclasses.replace(b, **{f.name: getattr(b, f.name).to(device) for f in dataclasses.fields(b)
                                       if isinstance(getattr(b, f.name), torch.Tensor)})
             for b in batches(cfg.batch_size, members)]
+    return agent, data
+
+
+def offshift_step(agent: Any, data: list[Any]) -> Callable[[int], Any]:
+    """The timed call: update ``i`` on pre-sampled minibatch ``i mod len(data)``."""
+    return lambda i: agent.update(data[i % len(data)])
+
+
+def offshift_rate(algo: str, preset: str, members: int, seconds: float, compile: bool = False,
+                  device: str = "cpu") -> float:
+    import torch
+
+    agent, data = offshift_agent(algo, preset, members, compile, device)
     if device == "cpu":
         return rate(offshift_step(agent, data), seconds)
 
@@ -407,17 +416,12 @@ def paired_d3rlpy(args: argparse.Namespace) -> dict[str, dict[str, float]]:
     """With d3rlpy importable here: ``{"bcq/paper": {"offshift": ups, "offshift compiled": ups,
     "d3rlpy": ups}, ...}``, medians of ``--d3rlpy-rounds`` rounds that alternate the three (M = 1),
     so that a drift of the host's speed falls on every side alike."""
-    from offshift.algos.registry import Spaces
-
-    spaces = Spaces(obs_shape=(OBS_DIM,), discrete=False, action_dim=ACT_DIM, action_low=(-1.0,) * ACT_DIM,
-                    action_high=(1.0,) * ACT_DIM)
     out = {}
     for key in (f"{a}/{p}" for a in ("bcq", "cql") for p in args.presets.split(",")):
         algo, preset = key.split("/")
         steps = {}
         for name, compile in (("offshift", False), ("offshift compiled", True))[: 1 + args.compile]:
-            mod, cfg = offshift_config(algo, preset, compile)
-            steps[name] = offshift_step(mod.make(cfg, spaces, members=1, seed=0), batches(cfg.batch_size, 1))
+            steps[name] = offshift_step(*offshift_agent(algo, preset, 1, compile))
         steps["d3rlpy"] = d3rlpy_step(algo, preset)
         rounds: dict[str, list[float]] = {k: [] for k in steps}
         for _ in range(args.d3rlpy_rounds):
@@ -430,14 +434,9 @@ def paired_d3rlpy(args: argparse.Namespace) -> dict[str, dict[str, float]]:
 
 
 def d3rlpy_rates(args: argparse.Namespace) -> dict[str, float] | str:
-    """``{"bcq/paper": ups, ...}`` or the reason there are none."""
-    keys = [f"{a}/{p}" for a in ("bcq", "cql") for p in args.presets.split(",")]
-    try:
-        import d3rlpy  # noqa: F401
-
-        return {k: d3rlpy_rate(*k.split("/"), args.seconds) for k in keys}
-    except ImportError:
-        pass
+    """``{"bcq/paper": ups, ...}`` from another venv's d3rlpy (``--d3rlpy-python`` or
+    $D3RLPY_PYTHON; d3rlpy importable here is timed paired instead, :func:`paired_d3rlpy`),
+    or the reason there are none."""
     python = args.d3rlpy_python or os.environ.get("D3RLPY_PYTHON")
     if not python:
         return ("d3rlpy is not importable here; pass --d3rlpy-python PATH (a venv with torch and d3rlpy, "

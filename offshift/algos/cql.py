@@ -365,6 +365,10 @@ class CQL:
         self.num_updates = 0
 
         self._in_graph = C.compile_whole(self.update_in_graph) if cfg.compile else None
+        # update_in_graph's optimizers; a temperature's only where it steps (eager leaves the others' state empty)
+        self._graph_optimizers = (self.actor_optimizer, self.critic_optimizer,
+                                  self.alpha_optimizer if cfg.automatic_entropy_tuning else None,
+                                  self.alpha_prime_optimizer if cfg.with_lagrange else None)
 
     # -- training -----------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
@@ -377,10 +381,7 @@ class CQL:
         random_actions = C.uniform((b, k, a_dim), -self.max_action, self.max_action, g, like)
         bc = self.num_updates < cfg.policy_eval_start  # rlkit counts from 1: one update's difference
         if self._in_graph is not None:
-            # the temperatures' optimizers only where they step (eager leaves the others' state empty)
-            used = (True, True, cfg.automatic_entropy_tuning, cfg.with_lagrange)
-            optimizers = (self.actor_optimizer, self.critic_optimizer, self.alpha_optimizer, self.alpha_prime_optimizer)
-            adams = tuple(C.adam_tensors(o) if u else None for o, u in zip(optimizers, used, strict=True))
+            adams = tuple(None if o is None else C.adam_tensors(o) for o in self._graph_optimizers)
             metrics = self._in_graph(adams, bc, *cast, eps_obs, eps_next, random_actions)
         else:
             obs, actions, rewards, next_obs, not_done = C.batch_arrange(*cast)
