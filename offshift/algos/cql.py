@@ -366,7 +366,7 @@ class CQL:
 
         self._in_graph = C.compile_whole(self.update_in_graph) if cfg.compile else None
         # update_in_graph's optimizers; a temperature's only where it steps (eager leaves the others' state empty)
-        self._graph_optimizers = (self.actor_optimizer, self.critic_optimizer,
+        self._stepped_in_graph = (self.actor_optimizer, self.critic_optimizer,
                                   self.alpha_optimizer if cfg.automatic_entropy_tuning else None,
                                   self.alpha_prime_optimizer if cfg.with_lagrange else None)
 
@@ -381,7 +381,7 @@ class CQL:
         random_actions = C.uniform((b, k, a_dim), -self.max_action, self.max_action, g, like)
         bc = self.num_updates < cfg.policy_eval_start  # rlkit counts from 1: one update's difference
         if self._in_graph is not None:
-            adams = tuple(None if o is None else C.adam_tensors(o) for o in self._graph_optimizers)
+            adams = tuple(None if o is None else C.adam_tensors(o) for o in self._stepped_in_graph)
             metrics = self._in_graph(adams, bc, *cast, eps_obs, eps_next, random_actions)
         else:
             obs, actions, rewards, next_obs, not_done = C.batch_arrange(*cast)
