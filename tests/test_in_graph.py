@@ -82,11 +82,11 @@ def test_mlp_at_other_tensors_is_the_mlp_with_those_parameters():
         a.at(list(b.parameters())[:-1])
 
 
-def test_compiled_narrow_layer_is_the_plain_product():
+@pytest.mark.parametrize("out", [1, 3])
+def test_compiled_narrow_layer_is_the_plain_product(out: int):
     """Inside a compiled graph a layer with fewer than C.MKL_MIN_COLUMNS outputs runs padded with
-    zero columns (C.affine): its values and the gradients through it are the eager ones to rounding,
-    for every member, including a member slice."""
-    out = 3
+    zero columns, and a one-output layer as the row-wise dot product (C.affine): its values and the
+    gradients through it are the eager ones to rounding, for every member, including a member slice."""
     mlp = VectorizedMLP(4, [8], out, 3, member_generators(0, 3, shared=False))
     params = [p.detach().clone() for p in mlp.parameters()]
     x = torch.randn(3, 5, 4, generator=torch.Generator().manual_seed(2))

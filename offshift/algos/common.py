@@ -187,6 +187,14 @@ def make_twin_critic(
 # and drops the extra outputs: the same values up to rounding. Eager keeps the plain product, whose
 # numbers the committed records hold. BCQ small, whole update compiled, paired in one process:
 # +11-13 % at M = 1, +11-15 % at M = 6 (2026-12-23).
+# A one-output layer (every critic's last) does better still as the row-wise dot product, which
+# inductor fuses with the ReLU before it into one pass over the activations ([12, 1000, 64] with
+# its ReLU: 144 us, against 599 padded): paired in one process, compiled, 2026-12-24: BCQ small
+# +7 % at M = 1 and +13 % at M = 6, TD3 and RRS K=3 (Hopper) +6.6 % and +6.5 %, CQL small
+# level (1.00 at M = 1, 0.98 at M = 6). Its weight gradient as the matching column sum was
+# slower in CQL's sliced backward (0.90 at M = 6), so :func:`weight_grad_` keeps the padding; so
+# does a layer of a few outputs, whose dot products were slower than the padded product
+# ([6, 1000, 64] to 3 outputs: 610 us against 338).
 MKL_MIN_COLUMNS = 16
 
 
@@ -199,9 +207,13 @@ def _narrow_pad(out: int) -> tuple[int, int] | None:
 
 
 def affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``baddbmm(b, x, w)``: ``[M, R, in] @ [M, in, out] + b``; see :data:`MKL_MIN_COLUMNS`."""
+    """``baddbmm(b, x, w)``: ``[M, R, in] @ [M, in, out] + b``. Inside a compiled graph a
+    one-output layer is the row-wise dot product, and a layer of fewer than
+    :data:`MKL_MIN_COLUMNS` outputs the product padded to that width (see there)."""
     out = w.shape[-1]
     pad = _narrow_pad(out)
+    if pad is not None and out == 1:
+        return (x * w.mT).sum(-1, keepdim=True) + b
     if pad is not None:
         return torch.baddbmm(F.pad(b, pad), x, F.pad(w, pad))[..., :out]
     return torch.baddbmm(b, x, w)
