@@ -478,6 +478,21 @@ def compare_slices(sizes: list[int], members: list[int], seconds: float, repeats
 
 
 # -- main -----------------------------------------------------------------------------------
+# The speed issue's goals against d3rlpy: >= 2x at the paper preset; >= 3x at the small one (its
+# JAX anchor's ratio there). Both sides do the same matmuls, so a goal whose rate needs more than
+# the measured matmul peak by the analytic count cannot be met by any layout on this machine.
+D3RLPY_GOALS = {"small": 3.0, "paper": 2.0}
+
+
+def d3rlpy_goal_line(key: str, rate: float, peak: float) -> str:
+    """d3rlpy's fraction of the matmul peak at ``key`` ("algo/preset", M = 1) and what the goal needs."""
+    algo, preset = key.split("/")
+    frac = update_flops(algo, preset, 1) * rate / peak
+    goal = D3RLPY_GOALS[preset]
+    return (f"  {'':<12} d3rlpy at {100 * frac:.1f}% of the matmul peak (analytic count): {goal:g}x d3rlpy would "
+            f"need {100 * goal * frac:.0f}% of it")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--threads", type=int, default=1, help="torch threads (the issue's reference figures: 2)")
@@ -618,6 +633,7 @@ def main(argv: list[str] | None = None) -> None:
         for key, med in paired_d3rlpy(args).items():
             print(f"  {key:<12} d3rlpy {med['d3rlpy']:7.1f} upd/s   "
                   + "   ".join(f"{k} {v:7.1f} (x{v / med['d3rlpy']:.2f})" for k, v in med.items() if k != "d3rlpy"))
+            print(d3rlpy_goal_line(key, med["d3rlpy"], peak))
         print(f"  [{load()}]")
         return
     theirs = d3rlpy_rates(args)  # another venv's d3rlpy, timed after offshift (not paired)
@@ -633,6 +649,7 @@ def main(argv: list[str] | None = None) -> None:
     for key, r in theirs.items():
         print(f"  {key:<12} d3rlpy {r:7.1f} upd/s   offshift {ours[key]:7.1f} upd/s   speed-up x{ours[key] / r:.2f}"
               f"   [{load()}]")
+        print(d3rlpy_goal_line(key, r, peak))
         ck = f"{key}/compiled/M=1"
         if ck in ours:
             print(f"  {'':<12} offshift compile=True {ours[ck]:7.1f} upd/s   speed-up x{ours[ck] / r:.2f}")

@@ -110,6 +110,30 @@ def test_compiled_narrow_layer_is_the_plain_product(out: int):
         torch.testing.assert_close(c, g, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize(("hidden", "x_cols"), [([8], 3), ([], 3), ([8, 8], C.REPEATED_POINTWISE_COLUMNS + 1)])
+def test_repeated_input_forward_is_the_concatenated_forward(hidden: list[int], x_cols: int):
+    """C.mlp_forward_repeated: eager, the concatenation of each state repeated beside its rows;
+    inside a compiled graph (the state's part of the first layer once per state, the rest as
+    multiply-adds) the same values to rounding, for every member, with a one-layer MLP and with
+    a per-row part too wide for multiply-adds. twin_q at ``repeat`` is twin_q at the repeated rows."""
+    g = torch.Generator().manual_seed(5)
+    m, b, n, s = 3, 4, 5, 6
+    mlp = VectorizedMLP(s + x_cols, hidden, 2, m, member_generators(0, m, shared=False))
+    state = torch.randn(1, b, s, generator=g)
+    other = torch.randn(m, b * n, x_cols, generator=g)
+    rows = state[0].repeat_interleave(n, 0)[None].expand(m, -1, -1)  # [M, B*n, S]: state i at rows i*n..i*n+n-1
+    want = C.mlp_forward(mlp, torch.cat([rows, other], -1))
+    with torch.no_grad():
+        assert torch.equal(C.mlp_forward_repeated(mlp, state, other, n), want)
+        got = torch.compile(C.mlp_forward_repeated, fullgraph=True, dynamic=False)(mlp, state, other, n)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+        critic = C.make_twin_critic(s + x_cols, [8], m, seed=0)
+        twin = C.twin_q(critic, rows[:1], other)
+        assert torch.equal(C.twin_q(critic, state, other, repeat=n), twin)
+        got = torch.compile(C.twin_q, fullgraph=True, dynamic=False)(critic, state, other, repeat=n)
+        torch.testing.assert_close(got, twin, rtol=1e-5, atol=1e-6)
+
+
 def test_compiled_narrow_weight_gradient_is_the_plain_product():
     """C.weight_grad_ accumulates x.mT @ g into its first argument; inside a compiled graph a
     gradient of fewer than C.MKL_MIN_COLUMNS columns is taken padded: the eager values to rounding,

@@ -126,18 +126,29 @@ def vae_terms(
     return recon_loss + kl_weight * kl_loss, recon_loss, kl_loss
 
 
-def decode(decoder: VectorizedMLP, obs: torch.Tensor, z: torch.Tensor, max_action: float) -> torch.Tensor:
-    """``D(s, z) = max * tanh(f(s, z))``; ``obs [1, R, O]``, ``z [1, R, L]`` -> ``[1, R, A]``."""
+def decode(
+    decoder: VectorizedMLP, obs: torch.Tensor, z: torch.Tensor, max_action: float, repeat: int = 1
+) -> torch.Tensor:
+    """``D(s, z) = max * tanh(f(s, z))``; ``obs [1, R, O]``, ``z [1, R, L]`` -> ``[1, R, A]``.
+    ``repeat > 1``: ``obs [1, R/repeat, O]``, each state once for its ``repeat`` latents
+    (:func:`C.mlp_forward_repeated`)."""
+    if repeat > 1:
+        return max_action * torch.tanh(C.mlp_forward_repeated(decoder, obs, z, repeat))
     return max_action * torch.tanh(C.mlp_forward(decoder, torch.cat([obs, z], -1)))
 
 
 def perturb(
-    actor: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, *, phi: float, max_action: float, **kw: Any
+    actor: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, *, phi: float, max_action: float,
+    repeat: int = 1, **kw: Any
 ) -> torch.Tensor:
-    """``xi(s, a) = clip(a + phi*max*tanh(f(s, a)), -max, max)``; ``obs [1|M, R, O]``, ``actions [1|M, R, A]``."""
+    """``xi(s, a) = clip(a + phi*max*tanh(f(s, a)), -max, max)``; ``obs [1|M, R, O]``, ``actions [1|M, R, A]``
+    (``repeat > 1``: ``obs [1|M, R/repeat, O]``, as in :func:`decode`)."""
     m = actor.members
     a = actions.expand(m, -1, -1)
-    out = C.mlp_forward(actor, torch.cat([obs.expand(m, -1, -1), a], -1), **kw)
+    if repeat > 1:
+        out = C.mlp_forward_repeated(actor, obs, a, repeat)
+    else:
+        out = C.mlp_forward(actor, torch.cat([obs.expand(m, -1, -1), a], -1), **kw)
     return (a + phi * max_action * torch.tanh(out)).clamp(-max_action, max_action)  # [M, R, A]
 
 
@@ -148,10 +159,10 @@ def bcq_target(
 ) -> torch.Tensor:
     """TD target ``[M, B]`` from ``rewards [M,B]``, ``next_obs [B,O]``, ``not_done [B]``, ``z [B, n, L]``."""
     b, n, _ = z.shape
-    rep = next_obs[:, None, :].expand(b, n, next_obs.shape[-1]).reshape(1, b * n, -1)  # [1, B*n, O]
-    sampled = decode(decoder, rep, z.reshape(1, b * n, -1), max_action)  # [1, B*n, A]
-    a = perturb(actor_target, rep, sampled, phi=phi, max_action=max_action)  # [M, B*n, A]
-    q = C.twin_q(critic_target, rep, a)  # [2, M, B*n]
+    s = next_obs[None]  # [1, B, O]: each next state once for its n candidates
+    sampled = decode(decoder, s, z.reshape(1, b * n, -1), max_action, repeat=n)  # [1, B*n, A]
+    a = perturb(actor_target, s, sampled, phi=phi, max_action=max_action, repeat=n)  # [M, B*n, A]
+    q = C.twin_q(critic_target, s, a, repeat=n)  # [2, M, B*n]
     q = lmbda * q.min(0).values + (1.0 - lmbda) * q.max(0).values  # [M, B*n] soft clipped double Q
     q = q.view(-1, b, n).max(-1).values  # [M, B]: best of the n candidates
     return rewards + not_done * gamma * q

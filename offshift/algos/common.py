@@ -228,11 +228,20 @@ def mlp_forward(
     Detached parameters let a loss take gradients w.r.t. the *input* only (the actor's
     dQ/da) without autograd computing every critic weight gradient that would be thrown away.
     """
+    return _layers_forward(mlp, x, 0, detach_params=detach_params, members=members)
+
+
+def _layers_forward(
+    mlp: VectorizedMLP, x: torch.Tensor, start: int, *, detach_params: bool = False,
+    members: slice | torch.Tensor | None = None,
+) -> torch.Tensor:
+    """:func:`mlp_forward` from layer ``start`` on, ``x`` the input of that layer."""
     n = len(mlp.layers)
     relu = isinstance(mlp.activation, nn.ReLU)
     w: torch.Tensor
     b: torch.Tensor
-    for i, layer in enumerate(mlp.layers):
+    for i in range(start, n):
+        layer = mlp.layers[i]
         w, b = layer.weight, layer.bias
         if members is not None:
             w, b = w[members], b[members]
@@ -244,6 +253,39 @@ def mlp_forward(
             # buffer per activation costs more than the ReLU itself on CPU.
             x = torch.relu_(x) if relu else mlp.activation(x)
     return x
+
+
+# The most columns of a repeated input's per-row part that :func:`mlp_forward_repeated` takes as
+# multiply-adds inside a compiled graph (an action, a VAE latent); a wider part is a product.
+REPEATED_POINTWISE_COLUMNS = 16
+
+
+def mlp_forward_repeated(mlp: VectorizedMLP, state: torch.Tensor, other: torch.Tensor, repeat: int) -> torch.Tensor:
+    """``mlp(cat([state', other], -1))`` -> ``[M, B*repeat, out]`` (M = ``mlp.members``), where
+    ``state [1|M, B, S]`` holds one row per state and ``state'`` repeats each of them ``repeat``
+    times to line up with ``other [1|M, B*repeat, X]`` (a state's sampled actions or latents).
+
+    Eager it is exactly that concatenation and :func:`mlp_forward`. Inside a compiled graph the
+    first layer takes the state's columns once per state (``B`` rows, not ``B*repeat``) and the
+    other columns as ``X`` multiply-adds, which inductor fuses with the broadcast sum, the bias
+    and the ReLU: the same sum in another order, without the concatenated copy (BCQ small's
+    target critic at M = 6, [12, 1000, 14] to 64 with its ReLU: 275 us against 562)."""
+    m, (ms, b, s) = mlp.members, state.shape
+    if not torch.compiler.is_compiling() or repeat == 1 or other.shape[-1] > REPEATED_POINTWISE_COLUMNS:
+        rows = state[:, :, None, :].expand(ms, b, repeat, s).reshape(ms, b * repeat, s)
+        return mlp_forward(mlp, torch.cat([rows.expand(m, -1, -1), other.expand(m, -1, -1)], -1))
+    first = mlp.layers[0]
+    w, bias = first.weight, first.bias  # [M, S+X, h], [M, 1, h]
+    per_state = torch.matmul(state, w[:, :s]) + bias  # [M, B, h]
+    h = per_state[:, :, None, :]  # [M, B, 1, h]
+    x = other.reshape(other.shape[0], b, repeat, -1)
+    for j in range(other.shape[-1]):
+        h = h + x[..., j, None] * w[:, None, None, s + j, :]  # [M, B, repeat, h]
+    h = h.reshape(m, b * repeat, -1)
+    if len(mlp.layers) == 1:
+        return h
+    h = torch.relu(h) if isinstance(mlp.activation, nn.ReLU) else mlp.activation(h)
+    return _layers_forward(mlp, h, 1)
 
 
 def weight_grad_(acc: torch.Tensor, x: torch.Tensor, grad_out: torch.Tensor) -> torch.Tensor:
@@ -276,9 +318,14 @@ def twin_input(obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, x], dim=0)  # [2M, R, O+A]: Q1 and Q2 see the same rows
 
 
-def twin_q(critic: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, **kw: Any) -> torch.Tensor:
-    """``[2, M, R]``: both critics of every member at the same (state, action) rows, one forward."""
+def twin_q(critic: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, *, repeat: int = 1,
+           **kw: Any) -> torch.Tensor:
+    """``[2, M, R]``: both critics of every member at the same (state, action) rows, one forward.
+    ``repeat > 1``: ``obs [1, R/repeat, O]`` holds each state once for its ``repeat`` consecutive
+    action rows (:func:`mlp_forward_repeated`)."""
     m, r = actions.shape[0], actions.shape[1]
+    if repeat > 1:
+        return mlp_forward_repeated(critic, obs, torch.cat([actions, actions], 0), repeat).view(2, m, r)
     return mlp_forward(critic, twin_input(obs, actions), **kw).view(2, m, r)
 
 
