@@ -146,6 +146,7 @@ def perturb(
     m = actor.members
     a = actions.expand(m, -1, -1)
     if repeat > 1:
+        assert not kw, "perturb(repeat > 1) takes the actor's own parameters, all members"
         out = C.mlp_forward_repeated(actor, obs, a, repeat)
     else:
         out = C.mlp_forward(actor, torch.cat([obs.expand(m, -1, -1), a], -1), **kw)

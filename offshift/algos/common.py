@@ -237,7 +237,6 @@ def _layers_forward(
 ) -> torch.Tensor:
     """:func:`mlp_forward` from layer ``start`` on, ``x`` the input of that layer."""
     n = len(mlp.layers)
-    relu = isinstance(mlp.activation, nn.ReLU)
     w: torch.Tensor
     b: torch.Tensor
     for i in range(start, n):
@@ -249,10 +248,15 @@ def _layers_forward(
             w, b = w.detach(), b.detach()
         x = affine(b, x, w)
         if i < n - 1:
-            # In place: baddbmm's backward does not need its output, and a fresh [M, R, h]
-            # buffer per activation costs more than the ReLU itself on CPU.
-            x = torch.relu_(x) if relu else mlp.activation(x)
+            x = _activate(mlp, x)
     return x
+
+
+def _activate(mlp: VectorizedMLP, x: torch.Tensor) -> torch.Tensor:
+    """The hidden activation of ``mlp`` on a layer's fresh output ``x``. A ReLU runs in place:
+    baddbmm's backward does not need its output, and a fresh [M, R, h] buffer per activation
+    costs more than the ReLU itself on CPU."""
+    return torch.relu_(x) if isinstance(mlp.activation, nn.ReLU) else mlp.activation(x)
 
 
 # The most columns of a repeated input's per-row part that :func:`mlp_forward_repeated` takes as
@@ -284,8 +288,7 @@ def mlp_forward_repeated(mlp: VectorizedMLP, state: torch.Tensor, other: torch.T
     h = h.reshape(m, b * repeat, -1)
     if len(mlp.layers) == 1:
         return h
-    h = torch.relu(h) if isinstance(mlp.activation, nn.ReLU) else mlp.activation(h)
-    return _layers_forward(mlp, h, 1)
+    return _layers_forward(mlp, _activate(mlp, h), 1)
 
 
 def weight_grad_(acc: torch.Tensor, x: torch.Tensor, grad_out: torch.Tensor) -> torch.Tensor:
