@@ -328,6 +328,7 @@ def twin_q(critic: VectorizedMLP, obs: torch.Tensor, actions: torch.Tensor, *, r
     action rows (:func:`mlp_forward_repeated`)."""
     m, r = actions.shape[0], actions.shape[1]
     if repeat > 1:
+        assert not kw, "twin_q(repeat > 1) takes the critic's own parameters, all members"
         return mlp_forward_repeated(critic, obs, torch.cat([actions, actions], 0), repeat).view(2, m, r)
     return mlp_forward(critic, twin_input(obs, actions), **kw).view(2, m, r)
 
